@@ -64,6 +64,16 @@ def _one(preset: str, dtype: str, passes: int, repeats: int) -> dict:
     compile_s = time.perf_counter() - t
     run_v = timed(lambda: vmapped(graphdef, params, pts, keys), repeats)
     run_s = timed(sequential, max(3, repeats // 5))
+    # the user-facing call on a raw camera-sized view in meters: FPS to num_input,
+    # normalisation and its inverse, the std, all in the one jitted call
+    from jaxgrasp.models.inference import complete
+
+    raw = np.concatenate([d] * 10)[:20000] * 0.05 + np.array([0.4, 0.1, 0.05])
+    raw = raw + rng.normal(scale=1e-3, size=raw.shape)
+    t = time.perf_counter()
+    jax.block_until_ready(complete((graphdef, params), raw, 0, passes).std)
+    compile_c = time.perf_counter() - t
+    run_c = timed(lambda: complete((graphdef, params), raw, 0, passes).std, repeats)
     stats = jax.devices()[0].memory_stats() or {}
     return {
         "preset": preset,
@@ -74,6 +84,8 @@ def _one(preset: str, dtype: str, passes: int, repeats: int) -> dict:
         "compile_single_s": compile_s,
         "vmapped_ms": run_v * 1e3,
         "sequential_ms": run_s * 1e3,
+        "complete_ms": run_c * 1e3,
+        "compile_complete_s": compile_c,
         "peak_MiB": stats.get("peak_bytes_in_use", 0) / 2**20,
         "device": jax.devices()[0].device_kind,
     }
@@ -92,8 +104,8 @@ def main() -> None:
         return
     print(f"{a.passes} passes, median of {a.repeats} calls")
     print("| preset | dtype | device | params (M) | compile (s) | vmapped (ms) | sequential (ms) "
-          "| sequential / vmapped | peak memory (MiB) |")  # fmt: skip
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|", flush=True)
+          "| sequential / vmapped | complete() 20k pts (ms) | peak memory (MiB) |")  # fmt: skip
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
     failed = 0
     for preset in a.presets:
         for dtype in a.dtypes:
@@ -108,7 +120,7 @@ def main() -> None:
             print(f"| {r['preset']} | {r['dtype']} | {r['device']} | {r['params_M']:.2f} "
                   f"| {r['compile_vmapped_s']:.1f} | {r['vmapped_ms']:.2f} "
                   f"| {r['sequential_ms']:.1f} | {r['sequential_ms'] / r['vmapped_ms']:.1f}x "
-                  f"| {r['peak_MiB']:.0f} |", flush=True)  # fmt: skip
+                  f"| {r['complete_ms']:.2f} | {r['peak_MiB']:.0f} |", flush=True)  # fmt: skip
     sys.exit(1 if failed else 0)
 
 

@@ -58,3 +58,25 @@ def test_interrupted_run_resumes_to_the_same_weights(data, tmp_path):
     assert resumed["finished"] and resumed["step"] == whole["step"]
     for a, b in zip(_params(whole["model"]), _params(resumed["model"]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_warm_start_from_exported_weights(data, tmp_path):
+    """init_from starts from exported weights at the given step; a bad folder is an error."""
+    import dataclasses
+
+    from jaxgrasp.errors import InputError
+    from jaxgrasp.models.checkpoint import save_checkpoint
+
+    short = dataclasses.replace(CFG, max_steps=4)
+    first = fit(short, data, None, tmp_path / "a", progress=False)
+    save_checkpoint(first["model"], CFG.model_config(), tmp_path / "export", {})
+    warm = dataclasses.replace(CFG, init_from=str(tmp_path / "export"), start_step=4, max_steps=4)
+    same = fit(warm, data, None, tmp_path / "b", progress=False)
+    assert same["step"] == 4  # nothing left to do: the weights are the exported ones
+    for a, b in zip(_params(first["model"]), _params(same["model"]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-3, rtol=1e-2)
+    more = fit(dataclasses.replace(warm, max_steps=6), data, None, tmp_path / "c", progress=False)
+    assert more["step"] == 6 and np.isfinite(more["loss"])
+    with pytest.raises(InputError):
+        fit(dataclasses.replace(warm, init_from=str(tmp_path / "nowhere")), data, None,
+            tmp_path / "d", progress=False)  # fmt: skip

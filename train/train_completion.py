@@ -90,7 +90,9 @@ def main(args: Args) -> int:
     if history.exists():
         meta["validation"] = [json.loads(line) for line in history.read_text().splitlines()]
     save_checkpoint(out["model"], args.train.model_config(), args.out / "export", meta)
-    print(f"step {out['step']}/{out['total_steps']}, exported to {args.out / 'export'}")
+    rate = out["steps_run"] / max(out["loop_s"], 1e-9)
+    print(f"step {out['step']}/{out['total_steps']} ({out['steps_run']} steps this run, "
+          f"{rate:.2f} steps/s incl. compile and validation), exported to {args.out / 'export'}")
     return 0
 
 

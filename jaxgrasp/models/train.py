@@ -66,6 +66,8 @@ class TrainConfig:
     keep_checkpoints: int = 2
     val_views: int = 256
     log_every: int = 50
+    init_from: str | None = None  # exported weights (save_checkpoint folder) to start from
+    start_step: int = 0  # with init_from: the step those weights had (keeps the lr schedule)
 
     def model_config(self) -> CompletionConfig:
         over = {"dtype": self.dtype}
@@ -245,11 +247,15 @@ def fit(
     step = ckpt.latest() or 0
     if step:
         params, opt_state = ckpt.restore(step, (params, opt_state))
+    elif cfg.init_from is not None:  # warm start: weights only, fresh optimiser moments
+        params = _init_params(cfg, mcfg, params)
+        step = cfg.start_step
     _write_run_config(out, cfg, mcfg, n_train, spe, total)
     writer = SummaryWriter(str(out / "tb"))
     bar = tqdm(total=total, initial=step, disable=not progress, unit="step")
     loss = float("nan")
     stopped_early = False
+    step0, t_loop = step, time.perf_counter()
     while step < total:
         idx = _batch_indices(cfg, step, n_train, spe)
         params, opt_state, loss_arr = train_step(
@@ -276,7 +282,18 @@ def fit(
     ckpt.close()
     model = nnx.merge(graphdef, params)
     return {"model": model, "step": step, "total_steps": total, "loss": loss,
-            "finished": not stopped_early and step >= total}  # fmt: skip
+            "finished": not stopped_early and step >= total,
+            "steps_run": step - step0, "loop_s": time.perf_counter() - t_loop}  # fmt: skip
+
+
+def _init_params(cfg: TrainConfig, mcfg: CompletionConfig, like):
+    from jaxgrasp.models.checkpoint import load_checkpoint
+
+    model, got, _ = load_checkpoint(cfg.init_from, expect_preset=mcfg.preset)
+    if dataclasses.replace(got, dropout=mcfg.dropout, dtype=mcfg.dtype) != mcfg:
+        raise InputError(f"init_from {cfg.init_from}: its network differs from this run's")
+    params = nnx.split(model)[1]
+    return jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, b.dtype), params, like)
 
 
 def _validate(graphdef, params, val, cfg, mcfg, step, spe, writer, out: Path, bar) -> None:
