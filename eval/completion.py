@@ -7,7 +7,8 @@ drawn (seeded) and completed four ways: (a) the partial alone, (b) mirror symmet
 the best vertical plane, (c) the deterministic network (one pass, dropout off), (d) the MC
 mean (T passes). Prints a markdown table (CD-L1 x1e3 [m], CD-L2 x1e3 [m^2], F-score@1cm)
 and the calibration of the MC std (Spearman with the distance to the true surface, AUSE,
-std in mm on the near and far side), and writes it with per-view rows to --out.
+std in mm on the near and far side), for the paper's per-point std and for the surface std
+(`complete(..., std_kind="surface")`), and writes it with per-view rows to --out.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def evaluate_view(model, view, key, num_samples: int, intr) -> dict:
     gt = np.asarray(view.complete_world, np.float64)
     partial = np.asarray(view.partial_world, np.float64)
     det = complete(model, partial, key, num_samples=1, dropout=False)
-    mc = complete(model, partial, key, num_samples=num_samples, dropout=True)
+    mc = complete(model, partial, key, num_samples=num_samples, dropout=True, return_samples=True)
     mirror = M.mirror_completion(partial, np.asarray(view.T_world_cam), intr.K)
     row = {}
     for name, cloud in (
@@ -40,19 +41,26 @@ def evaluate_view(model, view, key, num_samples: int, intr) -> dict:
     ):
         m = M.cloud_metrics(cloud, gt)  # fmt: skip
         row[name] = {"cd_l1": m.cd_l1, "cd_l2": m.cd_l2, "fscore": m.fscore}
-    pts, std = np.asarray(mc.points), np.asarray(mc.std)
-    is_input = np.asarray(mc.is_input)
+    pts, is_input = np.asarray(mc.points), np.asarray(mc.is_input)
     err = cKDTree(gt).query(pts, workers=-1)[0]
     pred = ~is_input
-    near, far = M.far_side_ratio(pts, std, is_input, np.asarray(view.T_world_cam)[:3, 3])
-    row["calibration"] = {
-        "spearman": M.spearman_std_error(std[pred], err[pred]),
-        "ause": M.ause(std[pred], err[pred]),
-        "std_mean_mm": float(std[pred].mean() * 1e3),
-        "std_near_mm": near * 1e3,
-        "std_far_mm": far * 1e3,
-    }
+    surface = np.where(is_input, 0.0, np.asarray(_surface_std(mc.points, mc.samples)))
+    for name, std in (("calibration", np.asarray(mc.std)), ("calibration_surface", surface)):
+        near, far = M.far_side_ratio(pts, std, is_input, np.asarray(view.T_world_cam)[:3, 3])
+        row[name] = {
+            "spearman": M.spearman_std_error(std[pred], err[pred]),
+            "ause": M.ause(std[pred], err[pred]),
+            "std_mean_mm": float(std[pred].mean() * 1e3),
+            "std_near_mm": near * 1e3,
+            "std_far_mm": far * 1e3,
+        }
     return row
+
+
+def _surface_std(points, samples):
+    from jaxgrasp.models.inference import surface_std
+
+    return surface_std(points, samples)
 
 
 def _mean(rows, *path):
@@ -74,12 +82,14 @@ def table(rows: list[dict]) -> str:
         l1, l2 = _mean(rows, key, "cd_l1") * 1e3, _mean(rows, key, "cd_l2") * 1e3
         lines.append(f"| {label} | {l1:.2f} | {l2:.4f} | {_mean(rows, key, 'fscore'):.3f} |")
     c = lambda k: _mean(rows, "calibration", k)
-    lines += ["", "| calibration (MC std, predicted points) | value |", "|---|---:|",
-              f"| Spearman(std, distance to surface) | {c('spearman'):.3f} |",
-              f"| AUSE (lower is better) | {c('ause'):.3f} |",
-              f"| mean std (mm) | {c('std_mean_mm'):.2f} |",
-              f"| mean std, camera side (mm) | {c('std_near_mm'):.2f} |",
-              f"| mean std, far side (mm) | {c('std_far_mm'):.2f} |"]  # fmt: skip
+    s = lambda k: _mean(rows, "calibration_surface", k)
+    lines += ["", "| calibration (MC std, predicted points) | point std (paper) | surface std |",
+              "|---|---:|---:|",
+              f"| Spearman(std, distance to surface) | {c('spearman'):.3f} | {s('spearman'):.3f} |",
+              f"| AUSE (lower is better) | {c('ause'):.3f} | {s('ause'):.3f} |",
+              f"| mean std (mm) | {c('std_mean_mm'):.2f} | {s('std_mean_mm'):.2f} |",
+              f"| mean std, camera side (mm) | {c('std_near_mm'):.2f} | {s('std_near_mm'):.2f} |",
+              f"| mean std, far side (mm) | {c('std_far_mm'):.2f} | {s('std_far_mm'):.2f} |"]  # fmt: skip
     return "\n".join(lines)
 
 

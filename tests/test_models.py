@@ -157,6 +157,29 @@ def test_mean_and_std_match_samples(mc):
     np.testing.assert_array_equal(s[:, inp], np.broadcast_to(mc.partial, s[:, inp].shape))
 
 
+def test_surface_std_matches_a_kd_tree_and_bounds_the_point_std(model, partial_cloud, mc):
+    """surface std_i = sqrt(mean_t min_j |mean_i - x_t,j|^2), never above the per-index std;
+    the same key gives the same mean, and input points keep std 0."""
+    from scipy.spatial import cKDTree
+
+    from jaxgrasp.models.inference import surface_std
+
+    s = np.asarray(mc.samples, np.float64)
+    mean = np.asarray(mc.points, np.float64)
+    ref = np.sqrt(np.mean([cKDTree(x).query(mean)[0] ** 2 for x in s], axis=0))
+    got = np.asarray(surface_std(mc.points, mc.samples))
+    np.testing.assert_allclose(got, ref, rtol=2e-3, atol=5e-5)  # radius 6 cm: about 3e-4 r
+    out = complete(model, partial_cloud, jax.random.key(0), num_samples=T, std_kind="surface")
+    np.testing.assert_array_equal(np.asarray(out.points), np.asarray(mc.points))
+    inp = np.asarray(out.is_input)
+    surf = np.asarray(out.std)
+    assert np.all(surf[inp] == 0.0)
+    assert np.all(surf[~inp] <= np.asarray(mc.std)[~inp] * (1 + 1e-4) + 5e-5)
+    assert surf[~inp].mean() > 0.0
+    with pytest.raises(InputError, match="std_kind"):
+        complete(model, partial_cloud, 0, num_samples=2, std_kind="normal")
+
+
 def test_same_key_same_output_other_key_differs(model, partial_cloud, mc):
     again = complete(model, partial_cloud, jax.random.key(0), num_samples=T, return_samples=True)
     np.testing.assert_array_equal(again.samples, mc.samples)

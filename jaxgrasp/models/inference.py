@@ -107,8 +107,41 @@ def prepare_partial(points, num_input: int, seed: int = 0) -> tuple[np.ndarray, 
     return padded, mask
 
 
-@_partial(jax.jit, static_argnames=("graphdef", "num_samples", "dropout", "return_samples"))
-def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_samples):
+STD_KINDS = ("point", "surface")
+SURFACE_CHUNK = 64  # mean points per step of the surface-std search: (64, T, D) distances
+
+
+@jax.jit
+def surface_std(mean: Float[Array, "d 3"], dense: Float[Array, "t d 3"]) -> Float[Array, " d"]:
+    """RMS over the passes of the distance from each mean point to that pass's cloud.
+
+    Unlike the per-index std, this ignores a point sliding along the surface between passes
+    (which moves no surface) and measures only disagreement about where the surface is.
+    Exact nearest neighbours over every point of every pass, in chunks of mean points.
+    Never above the per-index std (point i of pass t is one of the candidates). float32
+    rounding adds up to about 3e-4 of the cloud's radius where the passes agree exactly.
+    """
+    t, d, _ = dense.shape
+    origin = jnp.mean(mean, axis=0)  # centred: the |a|^2 + |b|^2 - 2ab expansion cancels less
+    mean, dense = mean - origin, dense - origin
+    n_chunks = -(-d // SURFACE_CHUNK)
+    padded = jnp.zeros((n_chunks * SURFACE_CHUNK, 3), mean.dtype).at[:d].set(mean)
+    b2 = jnp.sum(jnp.square(dense), axis=-1)  # (T, D)
+
+    def one(q):  # (c, 3) -> (c,) mean over passes of the squared nearest distance
+        d2 = jnp.sum(q * q, -1)[:, None, None] + b2[None] - 2.0 * jnp.einsum(
+            "cx,tdx->ctd", q, dense, precision=jax.lax.Precision.HIGHEST)  # fmt: skip
+        return jnp.mean(jnp.maximum(jnp.min(d2, axis=-1), 0.0), axis=-1)
+
+    ms = jax.lax.map(one, padded.reshape(n_chunks, SURFACE_CHUNK, 3))
+    return jnp.sqrt(ms.reshape(-1)[:d])
+
+
+@_partial(
+    jax.jit, static_argnames=("graphdef", "num_samples", "dropout", "return_samples", "std_kind")
+)
+def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_samples,
+              std_kind="point"):  # fmt: skip
     model = nnx.merge(graphdef, params)
     cfg = model.cfg
     partial = padded[sample_indices(padded, mask, cfg.num_input)]
@@ -120,10 +153,15 @@ def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_
     else:
         _, one = model.decode(state, None, deterministic=True)
         dense = jnp.broadcast_to(one, (num_samples, *one.shape))
-    mean = jnp.mean(dense, axis=0)
-    std = jnp.sqrt(jnp.mean(jnp.sum(jnp.square(dense - mean), axis=-1), axis=0))
     # Input points are not taken from the passes: they are the encoder input, exactly.
     is_input = jnp.arange(cfg.num_dense) >= cfg.num_folded
+    x_in = normalize(partial, center, scale)
+    dense = dense.at[:, cfg.num_folded :].set(x_in)
+    mean = jnp.mean(dense, axis=0)
+    if std_kind == "surface":
+        std = surface_std(mean, dense)
+    else:
+        std = jnp.sqrt(jnp.mean(jnp.sum(jnp.square(dense - mean), axis=-1), axis=0))
     std = jnp.where(is_input, 0.0, std)
     samples = denormalize(dense, center, scale) if return_samples else None
     points = denormalize(mean, center, scale).at[cfg.num_folded :].set(partial)
@@ -150,6 +188,7 @@ def complete(
     num_samples: int = DEFAULT_NUM_SAMPLES,
     dropout: bool = True,
     return_samples: bool = False,
+    std_kind: str = "point",
 ) -> CompletionResult:
     """Complete a partial cloud and measure per-point uncertainty by MC dropout.
 
@@ -163,6 +202,11 @@ def complete(
       dropout: False gives the deterministic network; with num_samples=1 that is the
         3DSGrasp baseline (std all 0).
       return_samples: also return every pass (T, D, 3).
+      std_kind: "point" (the paper's): point i's spread over the passes, sqrt(mean_t
+        ||x_t,i - mean_i||^2). "surface": sqrt(mean_t d(mean_i, pass t)^2), the distance from
+        the mean point to the nearest point of each pass; it ignores points sliding along the
+        surface and tracks the error better (eval/completion.py reports both). Input points
+        have std 0 in both.
 
     One jitted call: sampling, normalisation and the encoder run once; the T decoder passes
     run as one vmap. Output point i of every pass comes from the same coarse point and folding
@@ -178,9 +222,11 @@ def complete(
     else:
         graphdef, params = model_or_params
         cfg = nnx.merge(graphdef, params).cfg
+    if std_kind not in STD_KINDS:
+        raise InputError(f"std_kind must be one of {STD_KINDS}, got {std_kind!r}")
     if not isinstance(num_samples, int | np.integer) or num_samples < 1:
         raise InputError(f"num_samples must be a positive integer, got {num_samples!r}")
     key = _as_key(key)
     padded, mask = prepare_partial(partial, cfg.num_input, seed=_key_seed(key))
     return _complete(graphdef, params, padded, mask, key, int(num_samples), bool(dropout),
-                     bool(return_samples))  # fmt: skip
+                     bool(return_samples), std_kind)  # fmt: skip
