@@ -1,0 +1,168 @@
+"""Open-loop rollouts of one MjModel by three engines, with the same inputs and outputs.
+
+`rollout(scene, qpos0, qvel0, controls, record, impl)` steps N worlds from (qpos0, qvel0)
+with controls (N, T, nu) (control t is applied during step t) and returns the states after
+the steps in `record`, plus a per-world `invalid` flag (a non-finite value, a speed over
+SuccessRule.max_speed or the object beyond max_extent at any step).
+
+- "c": MuJoCo's C engine through mujoco.rollout: native threads over worlds, no Python in the
+  loop (the CPU path and the tests').
+- "jax": MJX; one jitted function, vmap over worlds of a lax.scan over steps (the GPU path).
+- "warp": the same MJX code with impl="warp" (MuJoCo Warp, `pip install mujoco-mjx[warp]`).
+Both start from a zero warm start; C runs in float64, MJX in float32.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from jaxgrasp.errors import InputError
+from jaxgrasp.sim.config import check_impl
+from jaxgrasp.sim.scene import Scene
+
+_C_CHUNK = 32  # worlds per mujoco.rollout call: bounds the (chunk, T, nstate) state buffer
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """qpos (N, R, nq), qvel (N, R, nv) after each recorded step; invalid (N,) bool."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    invalid: np.ndarray
+
+
+def _threads() -> int:
+    return max(1, min(os.cpu_count() or 1, 32))
+
+
+def _bad_c(scene: Scene, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    rule = scene.config.success
+    pos = qpos[..., scene.obj_qpos : scene.obj_qpos + 3]
+    finite = np.isfinite(qpos).all(axis=(1, 2)) & np.isfinite(qvel).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        fast = (np.abs(qvel) > rule.max_speed).any(axis=(1, 2))
+        far = (np.abs(pos) > rule.max_extent).any(axis=(1, 2))
+    return ~finite | fast | far
+
+
+def _rollout_c(scene: Scene, qpos0, qvel0, controls, record) -> Rollout:
+    from mujoco import rollout as mj_rollout
+
+    m = scene.model
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    i_qpos = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_TIME)
+    i_qvel = i_qpos + m.nq
+    data = mujoco.MjData(m)
+    init = np.zeros((len(qpos0), mujoco.mj_stateSize(m, full)))
+    for i in range(len(qpos0)):
+        mujoco.mj_resetData(m, data)
+        data.qpos[:], data.qvel[:] = qpos0[i], qvel0[i]
+        mujoco.mj_getState(m, data, init[i], full)
+    datas = [mujoco.MjData(m) for _ in range(_threads())]
+    qpos, qvel, bad = [], [], []
+    idx = np.asarray(record) - 1
+    for a in range(0, len(init), _C_CHUNK):
+        b = min(a + _C_CHUNK, len(init))
+        state, _ = mj_rollout.rollout(
+            m, datas, init[a:b], np.ascontiguousarray(controls[a:b]),
+            control_spec=mujoco.mjtState.mjSTATE_CTRL, initial_warmstart=np.zeros((b - a, m.nv)),
+        )  # fmt: skip
+        qp, qv = state[:, :, i_qpos:i_qvel], state[:, :, i_qvel : i_qvel + m.nv]
+        bad.append(_bad_c(scene, qp, qv))
+        qpos.append(qp[:, idx].copy())
+        qvel.append(qv[:, idx].copy())
+    return Rollout(np.concatenate(qpos), np.concatenate(qvel), np.concatenate(bad))
+
+
+@functools.lru_cache(maxsize=4)
+def _mjx_model(scene: Scene, impl: str):
+    try:
+        from mujoco import mjx
+    except ImportError:
+        raise InputError("impl 'jax' needs MJX: pip install mujoco-mjx") from None
+    if impl == "warp":
+        try:
+            import mujoco_warp  # noqa: F401
+        except ImportError:
+            raise InputError(
+                "impl 'warp' needs MuJoCo Warp: pip install 'mujoco-mjx[warp]' (NVIDIA GPU)"
+            ) from None
+    return mjx.put_model(scene.model, impl=impl)
+
+
+@functools.lru_cache(maxsize=8)
+def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...]):
+    """A jitted (qpos0 (N, nq), qvel0 (N, nv), controls (N, T, nu)) -> (qpos (N, R, nq),
+    qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    mx = _mjx_model(scene, impl)
+    rule = scene.config.success
+    o = scene.obj_qpos
+
+    def bad_of(d):
+        finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
+        fast = jnp.abs(d.qvel).max() > rule.max_speed
+        far = jnp.abs(d.qpos[o : o + 3]).max() > rule.max_extent
+        return ~finite | fast | far
+
+    marks = jnp.asarray(segments, jnp.int32)
+
+    def one(qpos0, qvel0, controls):
+        d = mjx.make_data(mx, impl=impl).replace(qpos=qpos0, qvel=qvel0)
+        R = len(segments)
+        buf = (jnp.zeros((R,) + d.qpos.shape, d.qpos.dtype),
+               jnp.zeros((R,) + d.qvel.shape, d.qvel.dtype))  # fmt: skip
+
+        # One scan over every step (one compiled step body); the states after the recorded
+        # steps are written into a small buffer instead of stacking all T states.
+        def step(carry, xs):
+            d, bad, (qb, vb) = carry
+            u, t = xs
+            d = mjx.step(mx, d.replace(ctrl=u))
+            hit = (marks == t + 1)[:, None]
+            qb, vb = jnp.where(hit, d.qpos[None], qb), jnp.where(hit, d.qvel[None], vb)
+            return (d, bad | bad_of(d), (qb, vb)), None
+
+        steps = jnp.arange(controls.shape[0], dtype=jnp.int32)
+        (_, bad, (qb, vb)), _ = jax.lax.scan(step, (d, jnp.array(False), buf), (controls, steps))
+        return qb, vb, bad
+
+    return jax.jit(jax.vmap(one))
+
+
+def _rollout_mjx(scene: Scene, qpos0, qvel0, controls, record, impl: str) -> Rollout:
+    import jax.numpy as jnp
+
+    run = _mjx_runner(scene, impl, tuple(int(r) for r in record))
+    qpos, qvel, bad = run(
+        jnp.asarray(qpos0, jnp.float32),
+        jnp.asarray(qvel0, jnp.float32),
+        jnp.asarray(controls, jnp.float32),
+    )
+    return Rollout(np.asarray(qpos, np.float64), np.asarray(qvel, np.float64), np.asarray(bad))
+
+
+def rollout(scene: Scene, qpos0, qvel0, controls, record, impl: str = "c") -> Rollout:
+    """Step N worlds through controls (N, T, nu); states after the (1-based, increasing) steps
+    in `record` (the last one must be T)."""
+    check_impl(impl)
+    qpos0 = np.asarray(qpos0, np.float64).reshape(-1, scene.model.nq)
+    qvel0 = np.asarray(qvel0, np.float64).reshape(-1, scene.model.nv)
+    controls = np.asarray(controls, np.float64)
+    record = [int(r) for r in record]
+    if controls.shape != (len(qpos0), controls.shape[1], scene.model.nu):
+        raise ValueError(f"controls: expected (N, T, {scene.model.nu}), got {controls.shape}")
+    if record != sorted(set(record)) or record[0] < 1 or record[-1] != controls.shape[1]:
+        raise ValueError(f"record steps {record} must increase from >= 1 to T")
+    if impl == "c":
+        return _rollout_c(scene, qpos0, qvel0, controls, record)
+    return _rollout_mjx(scene, qpos0, qvel0, controls, record, impl)

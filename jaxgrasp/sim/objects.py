@@ -1,0 +1,252 @@
+"""The object as a simulated rigid body: convex collision hulls, mass, inertia.
+
+MuJoCo collides a mesh geom through its convex hull, so a non-convex object is a set of convex
+pieces, each its own geom. MJX's convex-convex collision (the object's hulls against the
+gripper's boxes and the arm's link hulls) runs a fixed-size support search over every vertex
+of both hulls; MJX's documentation asks for at most 32 vertices per hull for mesh-mesh
+collisions (64 against primitives), so every hull here has at most MAX_HULL_VERTICES.
+
+Where the hulls come from:
+- YCB: the V-HACD parts of collision_vhacd.obj (up to 64 vertices each); a part with more
+  than MAX_HULL_VERTICES is cut by planes into convex pieces (`split_hull`: exact, the pieces'
+  union is the part) until each piece is within the limit.
+- built-in / procedural: a convex mesh whose hull is already small is its own hull (the box:
+  8 vertices); any other is decomposed by CoACD (Wei et al. 2022) with max_ch_vertex =
+  MAX_HULL_VERTICES; results are cached on disk by mesh content (CACHE_ENV).
+- custom hulls (`sim_object_from_hulls`) are checked, never changed: a hull over the limit is
+  refused with a message saying how to fix it.
+
+Frames: the object's own (mesh) frame, meters, which is also the frame of its free body.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.sim.config import PhysicsConfig
+
+# MJX (mujoco/mjx/_src/collision_convex.py) searches every hull vertex for convex-convex
+# contacts; the MJX documentation's guidance is <= 32 vertices per hull for mesh-mesh pairs.
+MAX_HULL_VERTICES = 32
+# Each hull is a geom; MJX compiles one collision function per (hull, robot geom) pair, so
+# compile time and memory grow with the count. The densest YCB decompositions (bowl, chain)
+# have 80 parts, ~100 after splitting.
+MAX_HULLS = 128
+# A hull thinner than this (m^3) is degenerate: MuJoCo's qhull fails or gives a flat mesh.
+MIN_HULL_VOLUME = 1e-10
+# A mesh whose volume is this close to its hull's is treated as convex.
+CONVEX_RATIO = 0.99
+# CoACD settings: concavity threshold 0.05 (CoACD's default), at most 16 parts (hand-sized
+# objects need fewer), each decimated to MAX_HULL_VERTICES, a fixed seed (reproducible).
+COACD_THRESHOLD = 0.05
+COACD_MAX_HULLS = 16
+COACD_SEED = 0
+CACHE_ENV = "JAXGRASP_CACHE_DIR"
+_MAX_SPLIT_DEPTH = 6
+DEFAULT_PHYSICS = PhysicsConfig()
+
+
+@dataclass(frozen=True)
+class SimObject:
+    """A rigid object for the trials, in its own frame (meters, kg).
+
+    mesh: the surface (rendered by the camera model). hulls: convex pieces, each (V_i, 3)
+    float64 with 4 <= V_i <= MAX_HULL_VERTICES. mass (kg), com (3,) and inertia (3, 3) about
+    the com: from the mesh's volume at the given density (or the hulls' when the mesh is not a
+    closed volume). source: "builtin" | "procedural" | "ycb" | "custom".
+    """
+
+    name: str
+    mesh: trimesh.Trimesh
+    hulls: tuple[np.ndarray, ...]
+    mass: float
+    com: np.ndarray
+    inertia: np.ndarray
+    source: str
+
+    @property
+    def n_hull_vertices(self) -> tuple[int, ...]:
+        return tuple(len(h) for h in self.hulls)
+
+
+def _hull(vertices: np.ndarray) -> trimesh.Trimesh:
+    return trimesh.convex.convex_hull(np.asarray(vertices, dtype=np.float64))
+
+
+def _cut(hull: trimesh.Trimesh, normal: np.ndarray, offset: float) -> list[np.ndarray]:
+    """Vertices of the two convex pieces of `hull` on either side of the plane n.x = offset."""
+    v = hull.vertices
+    s = v @ normal - offset
+    e = hull.edges_unique
+    crossing = (s[e[:, 0]] > 0) != (s[e[:, 1]] > 0)
+    a, b = v[e[crossing, 0]], v[e[crossing, 1]]
+    t = (s[e[crossing, 0]] / (s[e[crossing, 0]] - s[e[crossing, 1]]))[:, None]
+    section = a + t * (b - a)
+    return [np.vstack([v[s > 0], section]), np.vstack([v[s <= 0], section])]
+
+
+def split_hull(vertices, max_vertices: int = MAX_HULL_VERTICES, _depth: int = 0) -> list:
+    """Convex pieces (list of (V_i, 3) hull vertices, V_i <= max_vertices) whose union is the
+    convex hull of `vertices`: recursive cuts through the centroid, each along the principal
+    axis that leaves the smaller largest piece. Exact, no shrinking."""
+    hull = _hull(vertices)
+    if len(hull.vertices) <= max_vertices:
+        return [np.asarray(hull.vertices, dtype=np.float64)]
+    if _depth >= _MAX_SPLIT_DEPTH:
+        raise InputError(
+            f"a convex part with {len(hull.vertices)} vertices could not be cut into pieces of "
+            f"<= {max_vertices} vertices; simplify the collision mesh"
+        )
+    v = hull.vertices
+    centre = v.mean(axis=0)
+    _, _, axes = np.linalg.svd(v - centre, full_matrices=False)
+    best = None
+    for axis in axes:
+        pieces = _cut(hull, axis, float(axis @ centre))
+        sizes = [len(_hull(p).vertices) if len(p) >= 4 else 0 for p in pieces]
+        if min(len(p) for p in pieces) >= 4 and (best is None or max(sizes) < best[0]):
+            best = (max(sizes), pieces)
+    if best is None:
+        raise InputError("a convex part is degenerate (flat): it cannot be simulated")
+    out = []
+    for piece in best[1]:
+        if _hull(piece).volume > MIN_HULL_VOLUME:
+            out += split_hull(piece, max_vertices, _depth + 1)
+    return out
+
+
+def check_hulls(hulls, name: str = "object") -> tuple[np.ndarray, ...]:
+    """The hulls as float64 arrays, or InputError if any is outside MJX's limits.
+
+    Each hull (V, 3) meters needs 4 <= V <= MAX_HULL_VERTICES vertices (after taking its
+    convex hull) and a volume; at most MAX_HULLS hulls.
+    """
+    hulls = list(hulls)
+    if not hulls:
+        raise InputError(f"{name}: no collision hulls")
+    if len(hulls) > MAX_HULLS:
+        raise InputError(
+            f"{name}: {len(hulls)} collision hulls, more than MJX's practical limit of "
+            f"{MAX_HULLS}; merge parts or decompose more coarsely"
+        )
+    out = []
+    for i, h in enumerate(hulls):
+        pts = check_cloud(h, name=f"{name}: hull {i}", min_points=4)
+        try:
+            hull = _hull(pts)
+        except Exception as e:  # qhull raises several types on flat input
+            raise InputError(f"{name}: hull {i} is degenerate ({type(e).__name__})") from None
+        n = len(hull.vertices)
+        if n > MAX_HULL_VERTICES:
+            raise InputError(
+                f"{name}: hull {i} has {n} vertices, over MJX's limit of {MAX_HULL_VERTICES} "
+                "per convex hull for mesh-mesh collisions; split it "
+                "(jaxgrasp.sim.objects.split_hull) or decimate it"
+            )
+        if not hull.volume > MIN_HULL_VOLUME:
+            raise InputError(f"{name}: hull {i} is flat (volume {hull.volume:.2e} m^3)")
+        out.append(np.asarray(hull.vertices, dtype=np.float64))
+    return tuple(out)
+
+
+def _mass_properties(mesh: trimesh.Trimesh, hulls, density: float, min_mass: float):
+    if mesh.is_volume and mesh.volume > 0:
+        body = mesh.copy()
+    else:  # not a closed surface: the union of the hulls (overlaps counted twice)
+        body = trimesh.util.concatenate([_hull(h) for h in hulls])
+    body.density = density
+    mass = float(body.mass)
+    com = np.asarray(body.center_mass, dtype=np.float64)
+    inertia = np.asarray(body.moment_inertia, dtype=np.float64)
+    if mass < min_mass:
+        inertia = inertia * (min_mass / mass)
+        mass = min_mass
+    return mass, com, inertia
+
+
+def _cache_dir() -> Path:
+    value = os.environ.get(CACHE_ENV, "").strip()
+    base = Path(value) if value else Path.home() / ".cache" / "jaxgrasp"
+    return base / "hulls"
+
+
+def _coacd_hulls(mesh: trimesh.Trimesh) -> list[np.ndarray]:
+    key = hashlib.sha256(
+        np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
+        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+        + f"{COACD_THRESHOLD}-{COACD_MAX_HULLS}-{MAX_HULL_VERTICES}-{COACD_SEED}".encode()
+    ).hexdigest()[:24]
+    path = _cache_dir() / f"coacd_{key}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            return [z[k] for k in sorted(z.files, key=lambda s: int(s[1:]))]
+    try:
+        import coacd
+    except ImportError:
+        raise InputError(
+            "a non-convex object needs the CoACD convex decomposition: pip install coacd"
+        ) from None
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(
+        coacd.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)),
+        threshold=COACD_THRESHOLD, max_convex_hull=COACD_MAX_HULLS,
+        max_ch_vertex=MAX_HULL_VERTICES, decimate=True, seed=COACD_SEED,
+    )  # fmt: skip
+    hulls = [np.asarray(_hull(v).vertices) for v, _ in parts]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
+    np.savez(tmp, **{f"h{i}": h for i, h in enumerate(hulls)})
+    os.replace(tmp, path)
+    return hulls
+
+
+def procedural_hulls(mesh: trimesh.Trimesh) -> list[np.ndarray]:
+    """Hulls of a procedural mesh: its own hull when convex and small, else CoACD's parts."""
+    hull = mesh.convex_hull
+    convex = mesh.is_volume and mesh.volume >= CONVEX_RATIO * hull.volume
+    if convex and len(hull.vertices) <= MAX_HULL_VERTICES:
+        return [np.asarray(hull.vertices, dtype=np.float64)]
+    return _coacd_hulls(mesh)
+
+
+def ycb_hulls(name: str, ycb_root=None) -> list[np.ndarray]:
+    """The V-HACD parts of a YCB object, each cut into pieces within MAX_HULL_VERTICES."""
+    from jaxgrasp.data.ycb import load_ycb_collision_parts
+
+    hulls = []
+    for part in load_ycb_collision_parts(name, ycb_root):
+        if part.convex_hull.volume > MIN_HULL_VOLUME:
+            hulls += split_hull(part.vertices)
+    return hulls
+
+
+def sim_object_from_hulls(
+    name: str,
+    mesh: trimesh.Trimesh,
+    hulls,
+    physics: PhysicsConfig = DEFAULT_PHYSICS,
+    source: str = "custom",
+) -> SimObject:
+    """A SimObject of given hulls (checked by `check_hulls`, never changed) and mesh; mass
+    from physics.density."""
+    hulls = check_hulls(hulls, name)
+    check_cloud(mesh.vertices, name=f"{name}: mesh vertices", min_points=3)
+    mass, com, inertia = _mass_properties(mesh, hulls, physics.density, physics.min_mass)
+    return SimObject(name, mesh, hulls, mass, com, inertia, source)
+
+
+def sim_object(name: str, physics: PhysicsConfig = DEFAULT_PHYSICS, ycb_root=None) -> SimObject:
+    """The SimObject of a built-in, procedural or YCB object name (InputError if unknown)."""
+    from jaxgrasp.data.objects import load_object, object_spec
+
+    spec = object_spec(name, ycb_root)
+    mesh = load_object(name, ycb_root)
+    hulls = ycb_hulls(name, ycb_root) if spec.source == "ycb" else procedural_hulls(mesh)
+    return sim_object_from_hulls(name, mesh, hulls, physics, spec.source)

@@ -1,0 +1,241 @@
+"""Grasp trials: reset (placement + settling), perception, and grasp execution.
+
+`execute_grasps(scene, object_qpos, grasps, valid, impl)` is the execution half on its own:
+grasps given in the world frame -> outcomes, for B trials x G grasps at once (IK batched in
+JAX; the rollout one mujoco.rollout call on threads for impl "c", one jitted vmap of a scan
+for "jax" / "warp"). `run_trials(name, trials, seed, ...)` is a whole trial: reset, the
+wrist camera's partial view, the pipeline's top grasps, execution. docs/sim_protocol.md
+describes the protocol.
+
+The arm is not driven from the initial pose to each pre-grasp: it is put there (qpos set)
+once IK and the collision check pass, then every move (approach, lift, shake) runs on the
+Gen3's joint servos. The free-space move would take ~2 s of simulation per grasp and decides
+nothing the collision check at the pre-grasp does not.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from jaxgrasp.data.scene import PlacementConfig, place_on_table
+from jaxgrasp.sim import engines
+from jaxgrasp.sim.arm import GraspPlan, initial_pose, plan_grasps
+from jaxgrasp.sim.config import check_impl
+from jaxgrasp.sim.outcomes import Outcomes, classify, measure_states
+from jaxgrasp.sim.phases import PHASES, grasp_controls, schedule
+from jaxgrasp.sim.scene import Scene
+
+# The object starts this far above the table (m) and drops onto it while settling, so no
+# hull starts inside the table.
+SETTLE_DROP = 0.002
+
+
+def object_qpos(T_world_obj) -> np.ndarray:
+    """Free-joint qpos (..., 7) [x, y, z, qw, qx, qy, qz] of object poses (..., 4, 4)."""
+    T = np.asarray(T_world_obj, np.float64)
+    flat = T.reshape(-1, 4, 4)
+    out = np.zeros((len(flat), 7))
+    for i, t in enumerate(flat):
+        out[i, :3] = t[:3, 3]
+        mujoco.mju_mat2Quat(out[i, 3:], t[:3, :3].ravel())
+    return out.reshape(T.shape[:-2] + (7,))
+
+
+def object_pose(qpos7) -> np.ndarray:
+    """Object poses (..., 4, 4) of free-joint qpos (..., 7)."""
+    q = np.asarray(qpos7, np.float64)
+    flat = q.reshape(-1, 7)
+    out = np.tile(np.eye(4), (len(flat), 1, 1))
+    for i, x in enumerate(flat):
+        mat = np.zeros(9)
+        mujoco.mju_quat2Mat(mat, x[3:] / np.linalg.norm(x[3:]))
+        out[i, :3, :3], out[i, :3, 3] = mat.reshape(3, 3), x[:3]
+    return out.reshape(q.shape[:-1] + (4, 4))
+
+
+def random_placement(scene: Scene, rng: np.random.Generator) -> np.ndarray:
+    """T_world_obj (4, 4): a stable resting pose at a random position and yaw on the table
+    (jaxgrasp.data.scene.place_on_table), raised so the lowest hull point is SETTLE_DROP up."""
+    lay = scene.config.layout
+    cfg = PlacementConfig(xy_center=lay.object_center, xy_range=lay.object_range)
+    T = place_on_table(scene.obj.mesh, rng, cfg)
+    lowest = min(float((h @ T[2, :3]).min()) for h in scene.obj.hulls) + T[2, 3]
+    T[2, 3] += SETTLE_DROP - lowest
+    return T
+
+
+def _qpos(scene: Scene, arm: np.ndarray, obj7: np.ndarray) -> np.ndarray:
+    q = np.tile(scene.model.qpos0, (len(arm), 1))
+    q[:, scene.arm_qpos] = arm
+    q[:, scene.obj_qpos : scene.obj_qpos + 7] = obj7
+    return q
+
+
+def settle(scene: Scene, T_world_obj, impl: str = "c") -> tuple[np.ndarray, np.ndarray]:
+    """Drop objects at poses (B, 4, 4) onto the table with the arm still at the initial pose.
+
+    Returns the settled free-joint qpos (B, 7) and invalid (B,) (the settling blew up).
+    """
+    T = np.asarray(T_world_obj, np.float64).reshape(-1, 4, 4)
+    q_view = initial_pose(scene)
+    qpos0 = _qpos(scene, np.tile(q_view, (len(T), 1)), object_qpos(T))
+    n = schedule_settle_steps(scene)
+    ctrl = np.zeros((len(T), n, scene.model.nu))
+    ctrl[:, :, scene.arm_act] = q_view
+    ctrl[:, :, scene.grip_act] = scene.grip_open
+    out = engines.rollout(scene, qpos0, np.zeros((len(T), scene.model.nv)), ctrl, [n], impl)
+    obj = out.qpos[:, 0, scene.obj_qpos : scene.obj_qpos + 7]
+    return obj, out.invalid
+
+
+def schedule_settle_steps(scene: Scene) -> int:
+    return max(1, int(round(scene.config.phases.settle / scene.config.physics.timestep)))
+
+
+def _stay(plan: GraspPlan, run: np.ndarray, q_view: np.ndarray) -> GraspPlan:
+    """The plan with rows not run replaced by "stay at the initial pose" (fixed shapes)."""
+    keep = run[:, None]
+    q = lambda x: np.where(keep, x, q_view)
+    return GraspPlan(q(plan.q_pre), q(plan.q_grasp), q(plan.q_lift),
+                     np.where(keep[:, None], plan.dq_shake, 0.0), plan.reachable,
+                     plan.error_pos, plan.error_rot, plan.flipped)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Execution:
+    """Outcomes of B x G grasps (arrays (B, G) flattened to (B * G,) in `outcomes`) and the
+    IK plan; seconds spent in IK, the rollout and the measurements."""
+
+    outcomes: Outcomes
+    plan: GraspPlan
+    shape: tuple[int, int]
+    seconds: dict[str, float]
+
+
+def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
+                   settle_invalid=None) -> Execution:  # fmt: skip
+    """Execute grasps (B, G, 4, 4) (world frame) on objects at free-joint qpos (B, 7).
+
+    valid (B, G) bool marks real grasps (padding is "no_grasp"); settle_invalid (B,) marks
+    trials whose settling blew up (all their grasps are "invalid", none is run). Rows that
+    are unreachable or collide at the pre-grasp are not simulated; for impl "jax"/"warp" they
+    are padded with a still arm so the jitted shapes stay fixed. The outcome does not depend
+    on the impl (up to MJX's float32 arithmetic).
+    """
+    check_impl(impl)
+    grasps = np.asarray(grasps, np.float64)
+    B, G = grasps.shape[:2]
+    valid = np.ones((B, G), bool) if valid is None else np.asarray(valid, bool)
+    obj7 = np.repeat(np.asarray(obj_qpos, np.float64).reshape(B, 7), G, axis=0)
+    t0 = time.perf_counter()
+    plan = plan_grasps(scene, grasps.reshape(-1, 4, 4))
+    t1 = time.perf_counter()
+    qpos0 = _qpos(scene, plan.q_pre, obj7)
+    start = measure_states(scene, qpos0)
+    bad_start = np.zeros(B, bool) if settle_invalid is None else np.asarray(settle_invalid, bool)
+    bad_start = np.repeat(bad_start, G)
+    run = valid.ravel() & plan.reachable & ~(start.robot_table | start.robot_object) & ~bad_start
+    sch = schedule(scene)
+    record = [sch.ends[p] for p in PHASES]
+    rows = np.flatnonzero(run) if impl == "c" else np.arange(B * G)
+    run_plan = plan if impl == "c" else _stay(plan, run, initial_pose(scene))
+    ctrl = grasp_controls(scene, run_plan)[rows]
+    qpos_ends = np.repeat(qpos0[:, None], len(PHASES), axis=1)
+    invalid = np.zeros(B * G, bool)
+    if len(rows):
+        out = engines.rollout(scene, qpos0[rows], np.zeros((len(rows), scene.model.nv)), ctrl,
+                              record, impl)  # fmt: skip
+        qpos_ends[rows], invalid[rows] = out.qpos, out.invalid
+    invalid = (invalid & run) | bad_start
+    t2 = time.perf_counter()
+    ends = {p: measure_states(scene, np.where(run[:, None], qpos_ends[:, i], qpos0))
+            for i, p in enumerate(PHASES)}  # fmt: skip
+    target = grasps.reshape(-1, 4, 4)[:, :3, 3]
+    outcomes = classify(scene, start, ends, invalid, plan.reachable, valid.ravel(), target)
+    t3 = time.perf_counter()
+    seconds = {"ik": t1 - t0, "rollout": t2 - t1, "measure": t3 - t2}
+    return Execution(outcomes, plan, (B, G), seconds)
+
+
+@dataclass(frozen=True)
+class TrialsResult:
+    """B trials x G grasps of one object. outcomes / plan: flattened (B * G,) rows, trial-major.
+    object_pose (B, 4, 4): the settled object; grasp_poses (B, G, 4, 4), widths, scores, valid
+    (B, G) from the perception; n_points (B,) seen; settle_invalid (B,); completion: what the
+    pipeline completed with (or why not); seconds per stage."""
+
+    name: str
+    seed: int
+    impl: str
+    scorer: str
+    object_pose: np.ndarray
+    grasp_poses: np.ndarray
+    widths: np.ndarray
+    scores: np.ndarray
+    valid: np.ndarray
+    n_points: np.ndarray
+    settle_invalid: np.ndarray
+    messages: list[str]
+    completion: str
+    outcomes: Outcomes
+    plan: GraspPlan
+    seconds: dict[str, float]
+
+
+def trial_rng(seed: int, trial: int) -> np.random.Generator:
+    """The random generator of trial `trial` of run `seed` (placement, then sensor noise)."""
+    return np.random.default_rng([int(seed), int(trial)])
+
+
+def run_trials(name: str, trials: int, seed: int = 0, scorer: str = "antipodal",
+               impl: str = "c", checkpoint=None, completion=True, config=None,
+               scorer_weights=None) -> TrialsResult:  # fmt: skip
+    """Run `trials` trials of object `name`: reset, view, the pipeline's top grasps, execute.
+
+    checkpoint: a completion checkpoint folder (None: the shipped one if any); completion=False
+    grasps the partial cloud even when a checkpoint exists. The same arguments give the same
+    result (every draw comes from `trial_rng(seed, trial)`).
+    """
+    from jaxgrasp.sim.perception import grasps_of_view, load_completion, partial_view
+    from jaxgrasp.sim.scene import scene_for
+
+    check_impl(impl)
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        from jaxgrasp.errors import InputError
+
+        raise InputError(f"trials must be a positive integer, got {trials!r}")
+    timer = {}
+    t = time.perf_counter()
+    scene = scene_for(name) if config is None else scene_for(name, config)
+    model, completion_msg = load_completion(checkpoint) if completion else (None, "completion off")
+    G = scene.config.grasps_per_trial
+    rngs = [trial_rng(seed, i) for i in range(trials)]
+    placed = np.stack([random_placement(scene, r) for r in rngs])
+    timer["scene"] = time.perf_counter() - t
+    t = time.perf_counter()
+    obj7, settle_bad = settle(scene, placed, impl)
+    timer["settle"] = time.perf_counter() - t
+    t = time.perf_counter()
+    poses = object_pose(obj7)
+    views = []
+    for i, rng in enumerate(rngs):
+        cloud, T_cam = partial_view(scene, poses[i], rng)
+        views.append(grasps_of_view(cloud, T_cam, G, scorer, model, seed=int(rng.integers(2**31)),
+                                    scorer_weights=scorer_weights))  # fmt: skip
+    timer["perception"] = time.perf_counter() - t
+    valid = np.stack([v.valid for v in views])
+    grasps = np.stack([v.poses for v in views])
+    ex = execute_grasps(scene, obj7, grasps, valid, impl, settle_invalid=settle_bad)
+    timer.update(ex.seconds)
+    return TrialsResult(
+        name=name, seed=int(seed), impl=impl, scorer=scorer, object_pose=poses,
+        grasp_poses=grasps, widths=np.stack([v.widths for v in views]),
+        scores=np.stack([v.scores for v in views]), valid=valid,
+        n_points=np.array([len(v.cloud) for v in views]), settle_invalid=settle_bad,
+        messages=[v.message for v in views], completion=completion_msg, outcomes=ex.outcomes,
+        plan=ex.plan, seconds=timer,
+    )  # fmt: skip
