@@ -81,7 +81,7 @@ def _cmd_complete(args: argparse.Namespace) -> int:
     if args.num_samples < 1:
         raise InputError(f"--num-samples must be at least 1, got {args.num_samples}")
     written = complete_files(args.inputs, outputs, args.checkpoint, args.seed,
-                             args.num_samples, args.save_samples)  # fmt: skip
+                             args.num_samples, args.save_samples, args.std)  # fmt: skip
     for path in written:
         print(f"wrote {path}")
     return 0
@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     comp.add_argument("--num-samples", type=int, default=60, help="MC dropout passes T")
     comp.add_argument("--save-samples", action="store_true", help="store every pass (fp16)")
     comp.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
+    comp.add_argument("--std", default="point", choices=("point", "surface"),
+                      help="point: each point's spread over the passes (the paper's); surface: "
+                      "RMS distance of the mean point to each pass's cloud")  # fmt: skip
     comp.set_defaults(func=_cmd_complete)
 
     gr = sub.add_parser("grasp", help="grasps of a cloud, rescored by its uncertainty")

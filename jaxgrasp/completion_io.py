@@ -14,7 +14,9 @@ from jaxgrasp.errors import InputError
 DEFAULT_NUM_SAMPLES = 60
 
 
-def completion_arrays(result, seed: int, num_samples: int, checkpoint_info: dict) -> dict:
+def completion_arrays(
+    result, seed: int, num_samples: int, checkpoint_info: dict, std_kind: str = "point"
+) -> dict:
     """The arrays of a completion file from a CompletionResult (all in the caller's frame)."""
     out = {
         "points": np.asarray(result.points, np.float32),
@@ -26,6 +28,7 @@ def completion_arrays(result, seed: int, num_samples: int, checkpoint_info: dict
         "checkpoint": np.array(f"{checkpoint_info['name']} sha256:{checkpoint_info['sha256']}"),
         "norm_center": np.asarray(result.norm_center, np.float32),
         "norm_scale": np.asarray(result.norm_scale, np.float32),
+        "std_kind": np.array(std_kind),
     }
     if result.samples is not None:
         out["samples"] = np.asarray(result.samples, np.float16)
@@ -39,6 +42,7 @@ def complete_files(
     seed: int = 0,
     num_samples: int = DEFAULT_NUM_SAMPLES,
     save_samples: bool = False,
+    std_kind: str = "point",
 ) -> list[Path]:
     """Complete each input cloud file into its output .npz, with one loaded model.
 
@@ -57,8 +61,9 @@ def complete_files(
     written = []
     for cloud, out in zip(clouds, outputs, strict=True):
         result = complete(model, cloud, jax.random.key(seed), num_samples=num_samples,
-                          dropout=num_samples > 1, return_samples=save_samples)  # fmt: skip
-        arrays = completion_arrays(result, seed, num_samples, info)
+                          dropout=num_samples > 1, return_samples=save_samples,
+                          std_kind=std_kind)  # fmt: skip
+        arrays = completion_arrays(result, seed, num_samples, info, std_kind)
         written.append(write_npz(out, **arrays))
     return written
 

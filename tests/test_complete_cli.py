@@ -102,6 +102,13 @@ def test_complete_writes_the_design_format(cloud, tiny_checkpoint, tmp_path, cap
     assert main(args) == 0  # same seed, same output
     with np.load(out / "a.npz") as z:
         np.testing.assert_array_equal(z["points"], first)
+        assert str(z["std_kind"]) == "point"
+        point_std = z["std"].copy()
+    assert main([*args, "--std", "surface"]) == 0  # same passes, the surface std
+    with np.load(out / "a.npz") as z:
+        np.testing.assert_array_equal(z["points"], first)
+        assert str(z["std_kind"]) == "surface" and np.all(z["std"][z["is_input"]] == 0)
+        assert np.all(z["std"] <= point_std + 5e-5) and z["std"].mean() < point_std.mean()
 
 
 def test_complete_bad_input_writes_nothing(cloud, tiny_checkpoint, tmp_path, capsys):
