@@ -1,0 +1,174 @@
+"""Grasp trials on MuJoCo's C engine (impl "c"): scene, mount, IK, outcomes, determinism."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+
+from jaxgrasp.errors import InputError
+from jaxgrasp.grasp.gripper import ROBOTIQ_2F85
+from jaxgrasp.sim import engines, kinematics, objects, trials
+from jaxgrasp.sim.scene import GRIPPER_PREFIX, MOUNT_BODY, build_scene, scene_for
+
+# A top grasp of the built-in box standing on its 7 x 5 cm face (12 cm tall): approach
+# straight down, closing along world y (the 5 cm side), TCP 2.5 cm below the top.
+TOP_DOWN = np.stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
+
+
+def grasp(position, rotation=TOP_DOWN):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rotation, position
+    return T
+
+
+@pytest.fixture(scope="module")
+def box(menagerie_root):
+    return scene_for("box")
+
+
+@pytest.fixture(scope="module")
+def box_settled(box):
+    T = np.eye(4)
+    T[2, 3] = trials.SETTLE_DROP
+    obj, bad = trials.settle(box, T[None])
+    assert not bad.any()
+    return obj
+
+
+@pytest.fixture(scope="module")
+def three_grasps(box, box_settled):
+    """One execution of: a centred top grasp, the same grasp 12 cm beside the box, and a
+    top grasp 1.35 m from the arm's base (its reach is 0.9 m)."""
+    G = np.stack([grasp([0, 0, 0.095]), grasp([0, 0.12, 0.095]), grasp([0.85, 0, 0.1])])
+    return trials.execute_grasps(box, box_settled, G[None], impl="c")
+
+
+def test_box_scene_is_the_menagerie_arm_with_mjx_gripper(box):
+    m = box.model
+    assert m.nu == 8 and len(box.arm_qpos) == 7
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.timestep == 0.002
+    assert m.opt.impratio == 10.0
+    assert objects.MAX_HULL_VERTICES == 32 and box.obj.n_hull_vertices == (8,)
+    np.testing.assert_allclose(box.obj.mass, 0.07 * 0.05 * 0.12 * 800.0, rtol=1e-3)
+    pads = [m.geom(GRIPPER_PREFIX + p) for p in ("left_finger_pad", "right_finger_pad")]
+    assert all(p.condim == 4 and p.priority == 1 for p in pads)
+
+
+def test_mount_puts_the_tcp_between_the_open_pads(box):
+    """The grasp frame's TCP is midway between the pads of the settled open hand, on the
+    tool axis of the bracelet, x from the palm toward the fingertips, y pad to pad."""
+    m, d = box.model, mujoco.MjData(box.model)
+    d.qpos[box.arm_qpos] = box.q_home
+    d.ctrl[box.arm_act] = box.q_home
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    left, right = (d.geom_xpos[g] for g in box.pad_geoms)
+    tcp, R = d.site_xpos[box.tcp_site], d.site_xmat[box.tcp_site].reshape(3, 3)
+    np.testing.assert_allclose(tcp, (left + right) / 2, atol=1e-3)
+    np.testing.assert_allclose(
+        R[:, 1] @ (right - left) / np.linalg.norm(right - left), 1, atol=1e-3
+    )
+    bracelet = m.body(MOUNT_BODY).id
+    Rb, pb = d.xmat[bracelet].reshape(3, 3), d.xpos[bracelet]
+    local = Rb.T @ (tcp - pb)
+    np.testing.assert_allclose(local[:2], 0, atol=1e-3)  # on the tool axis, -z of the bracelet
+    assert 0.19 < -local[2] < 0.21  # 61.5 mm flange + ~140 mm to the pad centres
+    np.testing.assert_allclose(Rb.T @ R[:, 0], [0, 0, -1], atol=1e-6)
+    inner_gap = np.linalg.norm(right - left) - 2 * m.geom_size[box.pad_geoms[0], 0]
+    assert ROBOTIQ_2F85.max_aperture <= inner_gap < ROBOTIQ_2F85.max_aperture + 0.005
+
+
+def test_kinematics_match_mujoco(box):
+    m, d = box.model, mujoco.MjData(box.model)
+    rng = np.random.default_rng(0)
+    q = box.q_home + rng.uniform(-0.5, 0.5, (4, 7))
+    T_tcp = kinematics.forward_np(box.tcp, q)
+    T_cam = kinematics.forward_np(box.camera, q)
+    for i in range(4):
+        d.qpos[box.arm_qpos] = q[i]
+        mujoco.mj_fwdPosition(m, d)
+        np.testing.assert_allclose(T_tcp[i, :3, 3], d.site_xpos[box.tcp_site], atol=1e-5)
+        np.testing.assert_allclose(T_tcp[i, :3, :3].ravel(), d.site_xmat[box.tcp_site], atol=1e-5)
+        cam = m.camera("wrist").id
+        np.testing.assert_allclose(T_cam[i, :3, 3], d.cam_xpos[cam], atol=1e-5)
+        R_mj = d.cam_xmat[cam].reshape(3, 3)
+        np.testing.assert_allclose(T_cam[i, :3, 2], -R_mj[:, 2], atol=1e-5)  # OpenCV z forward
+
+
+def test_centred_top_grasp_on_the_box_succeeds(three_grasps):
+    o = three_grasps.outcomes
+    assert o.success[0] and o.cause[0] is None
+    assert o.pads_end[0].all() and o.lift[0] > 0.12 and o.slip[0] < 0.02
+
+
+def test_grasp_beside_the_box_is_an_empty_close(three_grasps):
+    o = three_grasps.outcomes
+    assert three_grasps.plan.reachable[1]
+    assert not o.success[1] and o.cause[1] == "empty_close"
+
+
+def test_pose_out_of_reach_is_unreachable(three_grasps):
+    o = three_grasps.outcomes
+    assert not three_grasps.plan.reachable[2]
+    assert not o.success[2] and o.cause[2] == "unreachable"
+
+
+def test_exploding_and_nan_states_are_invalid(box, box_settled):
+    q0 = trials._qpos(box, box.q_home[None].repeat(2, 0), box_settled.repeat(2, 0))
+    q0[1, box.obj_qpos] = np.nan
+    v0 = np.zeros((2, box.model.nv))
+    v0[0, box.obj_dof + 2] = 200.0  # m/s: over SuccessRule.max_speed
+    ctrl = np.zeros((2, 20, box.model.nu))
+    ctrl[:, :, box.arm_act] = box.q_home
+    out = engines.rollout(box, q0, v0, ctrl, [20], "c")
+    assert out.invalid.all()
+
+
+def test_same_seed_gives_the_same_outcome(box):
+    a = trials.run_trials("box", 1, seed=3, completion=False)
+    b = trials.run_trials("box", 1, seed=3, completion=False)
+    np.testing.assert_array_equal(a.object_pose, b.object_pose)
+    np.testing.assert_array_equal(a.grasp_poses, b.grasp_poses)
+    assert list(a.outcomes.cause) == list(b.outcomes.cause)
+    np.testing.assert_array_equal(a.outcomes.slip, b.outcomes.slip)
+    from jaxgrasp.sim.report import format_table, to_json
+
+    doc = json.loads(json.dumps(to_json(a)))
+    grasps = doc["trials"][0]["grasps"]
+    assert len(grasps) == 5 and {"success", "cause", "pose"} <= set(grasps[0])
+    assert all((g["cause"] is None) == g["success"] for g in grasps)
+    assert "box:" in format_table(a)
+
+
+def test_hulls_over_mjx_limits_are_refused(box):
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.03)  # 162 vertices
+    with pytest.raises(InputError, match="over MJX's limit of 32"):
+        objects.sim_object_from_hulls("ball", ball, [ball.vertices])
+    pieces = objects.split_hull(ball.vertices)
+    assert all(len(p) <= objects.MAX_HULL_VERTICES for p in pieces)
+    volume = sum(trimesh.convex.convex_hull(p).volume for p in pieces)
+    np.testing.assert_allclose(volume, ball.convex_hull.volume, rtol=1e-6)  # exact cuts
+    obj = objects.sim_object_from_hulls("ball", ball, pieces)
+    assert build_scene(obj).model.ngeom > len(pieces)
+
+
+def test_missing_menagerie_is_a_clear_error(box, tmp_path, monkeypatch):
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    with pytest.raises(InputError, match="MENAGERIE_ROOT"):
+        build_scene(box.obj)
+
+
+def test_unknown_object_is_refused(menagerie_root):
+    with pytest.raises(InputError, match="unknown object"):
+        objects.sim_object("no_such_object")
+
+
+def test_ycb_hulls_are_within_mjx_limits(ycb_root, menagerie_root):
+    obj = objects.sim_object("025_mug", ycb_root=ycb_root)
+    assert max(obj.n_hull_vertices) <= objects.MAX_HULL_VERTICES
+    assert len(obj.hulls) >= 54  # every V-HACD part, some cut in pieces
+    assert 0.05 < obj.mass < 0.3  # 138 cm^3 of mug at 800 kg/m^3
+    scene = build_scene(obj)
+    assert len(scene.object_geoms) == len(obj.hulls)
