@@ -118,6 +118,27 @@ def _cmd_grasp(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import json
+
+    from jaxgrasp.atomic import write_json
+    from jaxgrasp.sim.report import format_table, to_json
+    from jaxgrasp.sim.trials import run_trials
+
+    if args.trials < 1:
+        raise InputError(f"--trials must be at least 1, got {args.trials}")
+    result = run_trials(args.object, args.trials, seed=args.seed, scorer=args.scorer,
+                        impl=args.impl, checkpoint=args.checkpoint,
+                        completion=not args.no_completion,
+                        scorer_weights=args.scorer_weights)  # fmt: skip
+    print(f"jaxgrasp: {result.completion}", file=sys.stderr)
+    doc = to_json(result)
+    if args.out is not None:
+        write_json(args.out, doc)
+    print(json.dumps(doc) if args.json else format_table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxgrasp",
@@ -162,6 +183,24 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--seed", type=int, default=0)
     gr.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     gr.set_defaults(func=_cmd_grasp)
+
+    sim = sub.add_parser("sim", help="grasp trials in MuJoCo: Gen3 + 2F-85, success and cause")
+    sim.add_argument("--object", default="box", help="built-in, procedural or YCB object name")
+    sim.add_argument("--trials", type=int, default=1, help="trials (random placements)")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--scorer", default="antipodal", choices=("antipodal", "gpd", "pointnet"))
+    sim.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
+    sim.add_argument(
+        "--impl",
+        default="c",
+        choices=("c", "jax", "warp"),
+        help="c: MuJoCo on CPU threads; jax: MJX (GPU); warp: MJX on MuJoCo Warp",
+    )
+    sim.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
+    sim.add_argument("--no-completion", action="store_true", help="grasp the partial cloud")
+    sim.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    sim.add_argument("--out", default=None, help="also write the JSON to this file")
+    sim.set_defaults(func=_cmd_sim)
 
     data = sub.add_parser("data", help="datasets of partial views, YCB download")
     dsub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")

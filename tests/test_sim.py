@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import trimesh
 
+from jaxgrasp.cli import main
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85
 from jaxgrasp.sim import engines, kinematics, objects, trials
+from jaxgrasp.sim.report import format_table
 from jaxgrasp.sim.scene import GRIPPER_PREFIX, MOUNT_BODY, build_scene, scene_for
 
 # A top grasp of the built-in box standing on its 7 x 5 cm face (12 cm tall): approach
@@ -126,20 +128,40 @@ def test_exploding_and_nan_states_are_invalid(box, box_settled):
     assert out.invalid.all()
 
 
-def test_same_seed_gives_the_same_outcome(box):
+def test_same_seed_gives_the_same_outcome(box, capsys):
+    """run_trials twice with one seed (once through `jaxgrasp sim --json`): same trial."""
     a = trials.run_trials("box", 1, seed=3, completion=False)
-    b = trials.run_trials("box", 1, seed=3, completion=False)
-    np.testing.assert_array_equal(a.object_pose, b.object_pose)
-    np.testing.assert_array_equal(a.grasp_poses, b.grasp_poses)
-    assert list(a.outcomes.cause) == list(b.outcomes.cause)
-    np.testing.assert_array_equal(a.outcomes.slip, b.outcomes.slip)
-    from jaxgrasp.sim.report import format_table, to_json
-
-    doc = json.loads(json.dumps(to_json(a)))
+    argv = ["sim", "--object", "box", "--trials", "1", "--seed", "3", "--no-completion", "--json"]
+    assert main(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
     grasps = doc["trials"][0]["grasps"]
     assert len(grasps) == 5 and {"success", "cause", "pose"} <= set(grasps[0])
+    assert [g["cause"] for g in grasps] == list(a.outcomes.cause)
+    assert [g["success"] for g in grasps] == list(a.outcomes.success)
+    np.testing.assert_allclose(doc["trials"][0]["object_pose"], a.object_pose[0], atol=1e-5)
+    np.testing.assert_allclose([g["slip_m"] for g in grasps], a.outcomes.slip, atol=1e-5)
     assert all((g["cause"] is None) == g["success"] for g in grasps)
     assert "box:" in format_table(a)
+    other = trials.random_placement(box, trials.trial_rng(4, 0))
+    assert not np.allclose(other, trials.random_placement(box, trials.trial_rng(3, 0)))
+
+
+def test_cli_sim_bad_input_is_exit_2(menagerie_root, capsys):
+    assert main(["sim", "--object", "no_such_object"]) == 2
+    assert "unknown object" in capsys.readouterr().err
+    assert main(["sim", "--object", "box", "--trials", "0"]) == 2
+
+
+def test_warp_without_mujoco_warp_is_a_clear_error(box):
+    try:
+        import mujoco_warp  # noqa: F401
+
+        pytest.skip("mujoco_warp is installed")
+    except ImportError:
+        pass
+    with pytest.raises(InputError, match="mujoco-mjx\\[warp\\]"):
+        engines.rollout(box, box.model.qpos0[None], np.zeros((1, box.model.nv)),
+                        np.zeros((1, 1, box.model.nu)), [1], "warp")  # fmt: skip
 
 
 def test_hulls_over_mjx_limits_are_refused(box):
