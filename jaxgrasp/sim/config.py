@@ -28,8 +28,11 @@ class PhysicsConfig:
     impratio: 10, as Menagerie's robotiq_2f85: friction constraints 10x stiffer than normal
       ones, which removes most of the slow slip of a held object (MuJoCo's documentation
       recommends impratio > 1 with elliptic cones for grasping).
-    iterations / ls_iterations: Newton solver caps. 30 / 20 converge grasp contacts to
-      MuJoCo's tolerance in a few iterations at dt = 0.002; the caps bound MJX's while-loops.
+    iterations / ls_iterations: Newton solver caps, MuJoCo's defaults (100 / 50). Both
+      engines stop at MuJoCo's tolerance (Newton takes 1-10 iterations here), so the caps
+      cost nothing when it converges. Fewer line-search iterations leave a pinch's friction
+      unconverged: with 20, 11 of 32 centred top grasps of the box slid 2-23 cm during the
+      shake; with 30 or more, none moved over 1 mm.
     pad_friction: (sliding, torsional, rolling) of the 2F-85 pads, Menagerie's values
       (silicone on household objects, mu ~ 1). The pads have geom priority, so their friction
       and condim are used in every pad contact.
@@ -54,8 +57,8 @@ class PhysicsConfig:
     integrator: str = "implicitfast"
     cone: str = "elliptic"
     impratio: float = 10.0
-    iterations: int = 30
-    ls_iterations: int = 20
+    iterations: int = 100
+    ls_iterations: int = 50
     pad_friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
     pad_condim: int = 4
     object_friction: tuple[float, float, float] = (0.5, 0.005, 0.0001)
