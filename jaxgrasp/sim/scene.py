@@ -19,6 +19,9 @@ collides with the table and the object, never with itself (the trial's short joi
 moves do not fold the arm; the Menagerie Gen3 has no self-collision exclusions to reuse); the
 Gen3's base, shoulder and first half-arm links never touch either (they stay above
 z = 0.13 m and within 0.3 m of the base axis, the objects start 0.4 m away) and are excluded.
+The other links collide as bounding capsules of their Menagerie meshes (`_link_capsules`);
+the gripper keeps mjx_2f85's primitives. Visual geoms are discarded (the camera model renders
+the object itself).
 """
 
 from __future__ import annotations
