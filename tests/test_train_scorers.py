@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from jaxgrasp.grasp import gpd_net, pointnet
+from jaxgrasp.grasp import grasp_set as gs
 from jaxgrasp.grasp import train_scorers as ts
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,7 +126,7 @@ def test_gpd_dense_weights_load_back(gpd_run, gpd_root, tmp_path):
     images = np.random.default_rng(0).integers(0, 256, (4, 60, 60, 15), dtype=np.uint8)
     np.testing.assert_allclose(
         gpd_net.gpd_score(fresh, images),
-        ts.gpd_dense_scores(model, ts.gpd_features(model, images)),
+        ts.gpd_dense_scores(model, gs.gpd_features(model, images)),
         rtol=1e-5,
         atol=1e-4,
     )
@@ -148,7 +149,7 @@ def test_gpd_images_equal_the_whole_cloud_images():
     idx = np.flatnonzero(np.asarray(cands.valid))[:5]
     assert len(idx) >= 2
     shadow = gpd_shadow(pts, cam[None], seed=0)
-    ours = ts.gpd_images(pts, nrm, shadow, cands, idx, chunk=8)
+    ours = gs.gpd_images(pts, nrm, shadow, cands, idx, chunk=8)
     everything = np.ones(len(shadow), bool)
     for j, g in enumerate(idx):
         near = np.sum((pts - np.asarray(cands.samples)[g]) ** 2, axis=1) <= 0.1**2

@@ -1,4 +1,5 @@
-"""Train the learned grasp scorers (thin: parses arguments, calls jaxgrasp.grasp.train_scorers).
+"""Train the learned grasp scorers (thin: parses arguments, calls jaxgrasp.grasp's grasp_set,
+train_scorers and scorer_report).
 
   JAXGRASP_YCB_ROOT=... JAXGRASP_GPD_ROOT=... python train/train_grasp_scorer.py \
       --scorer both --cache-dir runs/scorer_data
@@ -11,6 +12,7 @@ folders.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -21,13 +23,15 @@ from typing import Literal
 import tyro
 
 from jaxgrasp.errors import InputError
+from jaxgrasp.grasp import grasp_set as gs
+from jaxgrasp.grasp import scorer_report as sr
 from jaxgrasp.grasp import train_scorers as ts
 
 
 @dataclass(frozen=True)
 class Args:
     scorer: Literal["pointnet", "gpd", "both"] = "both"
-    data: ts.GraspSetConfig = ts.GraspSetConfig()
+    data: gs.GraspSetConfig = gs.GraspSetConfig()
     test_views: int = 4  # views per held-out (YCB test) object
     procedural: int = 44  # procedural objects drawn (those of the train split are used)
     pointnet: ts.PointNetTrainConfig = field(default_factory=ts.PointNetTrainConfig)
@@ -43,27 +47,27 @@ def log(msg: str) -> None:
 
 
 def main(args: Args) -> int:
-    timer = ts.CpuTimer()
-    names = ts.training_objects(args.procedural)
-    train, built = ts.cached_grasp_set(
+    timer = gs.CpuTimer()
+    names = gs.training_objects(args.procedural)
+    train, built = gs.cached_grasp_set(
         args.cache_dir, "train", names, args.data, args.gpd_root, log
     )
-    test_cfg = ts.dataclasses.replace(args.data, views_per_object=args.test_views)
-    test, built_test = ts.cached_grasp_set(
-        args.cache_dir, "test", ts.test_objects(), test_cfg, args.gpd_root, log
+    test_cfg = dataclasses.replace(args.data, views_per_object=args.test_views)
+    test, built_test = gs.cached_grasp_set(
+        args.cache_dir, "test", gs.test_objects(), test_cfg, args.gpd_root, log
     )
     timer.mark("load_data")
     timer.seconds.update(build_train_set=built, build_test_set=built_test)
     log(f"train {len(train['gpd'])} grasps, test {len(test['gpd'])}")
     info = dict(data=args.data, test_views=args.test_views, train=train, test=test)
-    fit = ts.subset(train, 3000)  # the training fit, on a sample of the training grasps
+    fit = gs.subset(train, 3000)  # the training fit, on a sample of the training grasps
     if args.scorer in ("pointnet", "both"):
-        crops, classes = ts.pointnet_training_data(train)
+        crops, classes = gs.pointnet_training_data(train)
         model, losses = ts.train_pointnet(crops, classes, args.pointnet, log)
         timer.mark("train_pointnet")
-        held_out, train_fit = ts.evaluate_pointnet(model, test), ts.evaluate_pointnet(model, fit)
+        held_out, train_fit = sr.evaluate_pointnet(model, test), sr.evaluate_pointnet(model, fit)
         timer.mark("evaluate_pointnet")
-        ts.save_scorer(
+        sr.save_scorer(
             "pointnet",
             model,
             args.pointnet_out,
@@ -80,9 +84,9 @@ def main(args: Args) -> int:
             train["features"], train["gpd"], args.gpd_root, args.gpd, log
         )
         timer.mark("train_gpd")
-        held_out, train_fit = ts.evaluate_gpd(model, test), ts.evaluate_gpd(model, fit)
+        held_out, train_fit = sr.evaluate_gpd(model, test), sr.evaluate_gpd(model, fit)
         timer.mark("evaluate_gpd")
-        ts.save_scorer(
+        sr.save_scorer(
             "gpd", model, args.gpd_out, held_out, losses, args.gpd, info, timer, train_fit
         )
         log(f"wrote {args.gpd_out}: held-out accuracy {held_out['all']['accuracy']:.3f}")
