@@ -14,8 +14,10 @@ Both start from a zero warm start; C runs in float64, MJX in float32.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import sys
 from dataclasses import dataclass
 
 import mujoco
@@ -80,12 +82,20 @@ def _rollout_c(scene: Scene, qpos0, qvel0, controls, record) -> Rollout:
     return Rollout(np.concatenate(qpos), np.concatenate(qvel), np.concatenate(bad))
 
 
-@functools.lru_cache(maxsize=4)
-def _mjx_model(scene: Scene, impl: str):
+def _import_mjx():
+    """mujoco.mjx; its import prints "Failed to import warp" to stdout when MuJoCo Warp is
+    absent, which would corrupt `jaxgrasp sim --json`: that goes to stderr instead."""
     try:
-        from mujoco import mjx
+        with contextlib.redirect_stdout(sys.stderr):
+            from mujoco import mjx
     except ImportError:
         raise InputError("impl 'jax' needs MJX: pip install mujoco-mjx") from None
+    return mjx
+
+
+@functools.lru_cache(maxsize=4)
+def _mjx_model(scene: Scene, impl: str):
+    mjx = _import_mjx()
     if impl == "warp":
         try:
             import mujoco_warp  # noqa: F401
@@ -102,8 +112,8 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...]):
     qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps."""
     import jax
     import jax.numpy as jnp
-    from mujoco import mjx
 
+    mjx = _import_mjx()
     mx = _mjx_model(scene, impl)
     rule = scene.config.success
     o = scene.obj_qpos

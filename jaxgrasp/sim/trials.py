@@ -147,7 +147,8 @@ def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
     qpos_ends = np.repeat(qpos0[:, None], len(PHASES), axis=1)
     invalid = np.zeros(B * G, bool)
     if len(rows):
-        out = engines.rollout(scene, qpos0[rows], np.zeros((len(rows), scene.model.nv)), ctrl,
+        start_q = _qpos(scene, run_plan.q_pre, obj7)[rows]  # padded rows start at rest too
+        out = engines.rollout(scene, start_q, np.zeros((len(rows), scene.model.nv)), ctrl,
                               record, impl)  # fmt: skip
         qpos_ends[rows], invalid[rows] = out.qpos, out.invalid
     invalid = (invalid & run) | bad_start
