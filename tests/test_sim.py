@@ -117,7 +117,8 @@ def test_pose_out_of_reach_is_unreachable(three_grasps):
     assert not o.success[2] and o.cause[2] == "unreachable"
 
 
-def test_exploding_and_nan_states_are_invalid(box, box_settled):
+def test_exploding_and_nan_states_are_invalid(box, box_settled, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs the NaN warning to ./MUJOCO_LOG.TXT
     q0 = trials._qpos(box, box.q_home[None].repeat(2, 0), box_settled.repeat(2, 0))
     q0[1, box.obj_qpos] = np.nan
     v0 = np.zeros((2, box.model.nv))
