@@ -89,7 +89,8 @@ def table(rows: list[dict]) -> str:
               f"| AUSE (lower is better) | {c('ause'):.3f} | {s('ause'):.3f} |",
               f"| mean std (mm) | {c('std_mean_mm'):.2f} | {s('std_mean_mm'):.2f} |",
               f"| mean std, camera side (mm) | {c('std_near_mm'):.2f} | {s('std_near_mm'):.2f} |",
-              f"| mean std, far side (mm) | {c('std_far_mm'):.2f} | {s('std_far_mm'):.2f} |"]  # fmt: skip
+              f"| mean std, far side (mm) | {c('std_far_mm'):.2f} | {s('std_far_mm'):.2f} |",
+              ]  # fmt: skip
     return "\n".join(lines)
 
 

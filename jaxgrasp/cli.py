@@ -109,7 +109,7 @@ def _cmd_grasp(args: argparse.Namespace) -> int:
     config = CandidateConfig(num_samples=args.candidate_samples)
     result = detect_grasps(points, std, scorer=args.scorer, num=args.num, w_u=args.w_u,
                            uncertainty=args.uncertainty, seed=args.seed, scorer_weights=model,
-                           candidate_config=config)  # fmt: skip
+                           candidate_config=config, support_plane=args.support_plane)  # fmt: skip
     if args.out is not None:
         gj.write_grasp_json(args.out, result)
     print(json.dumps(gj.to_json(result)) if args.json else gj.format_table(result, args.top))
@@ -181,6 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--num-samples", type=int, default=60, help="MC passes T for --complete")
     gr.add_argument("--candidate-samples", type=int, default=500, help="GPD's num_samples")
     gr.add_argument("--seed", type=int, default=0)
+    gr.add_argument("--support-plane", type=float, nargs=4, default=None,
+                    metavar=("A", "B", "C", "D"), help="the table, a x + b y + c z + d = 0 with "
+                    "(a, b, c) toward the object, in the cloud's frame: hands reaching below it "
+                    "are removed (world frame of jaxgrasp data: 0 0 1 0)")  # fmt: skip
     gr.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     gr.set_defaults(func=_cmd_grasp)
 

@@ -127,7 +127,9 @@ def _grasp_stage(cloud, std, camera_position, scorer: str, seed: int, timer):
     from jaxgrasp.grasp.pipeline import detect_grasps
 
     def run():
-        return detect_grasps(cloud, std, scorer=scorer, seed=seed, camera_position=camera_position)
+        # the demo's frame is jaxgrasp.data's world frame: the table top is z = 0
+        return detect_grasps(cloud, std, scorer=scorer, seed=seed, camera_position=camera_position,
+                             support_plane=(0.0, 0.0, 1.0, 0.0))  # fmt: skip
 
     timer("grasps: candidates + scoring + Algorithm 1, first call", run)
     return timer("grasps: candidates + scoring + Algorithm 1, compiled", run)

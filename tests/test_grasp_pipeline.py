@@ -271,3 +271,46 @@ def test_learned_scorers_use_their_weights(box, gpd_root, pointnetgpd_root, tmp_
                          scorer_weights=pointnetgpd_root / "reference_weights.npz")  # fmt: skip
     assert len(pn) > 0 and np.all((pn.scores >= 0) & (pn.scores <= 1))
     assert P.POINTNET_FILTER in pn.filters and pn.w_u == pytest.approx(0.1)
+
+
+def test_support_plane_removes_hands_that_reach_below_the_table(box, results):
+    """The box rests on a table 3 cm below its centre (z = -0.03): with the plane, no kept
+    hand has a corner of its open-hand box below it, the rest are the same candidates, and
+    the count removed is reported; in another frame (shifted and tilted) the plane is honoured
+    there."""
+    pts, std = box
+    plain = results[0]
+    res = P.detect_grasps(
+        pts, std, num=NUM, candidate_config=CFG, seed=1, support_plane=(0.0, 0.0, 2.0, 0.06)
+    )  # z >= -0.03, unnormalised
+    assert res.filters[P.TABLE_FILTER] > 0 and res.num_valid < plain.num_valid
+    assert plain.num_valid - res.num_valid == res.filters[P.TABLE_FILTER]
+    corners = P.hand_box_corners(ROBOTIQ_2F85)
+    for pose in res.poses:
+        world = corners @ pose[:3, :3].T.astype(np.float64) + pose[:3, 3]
+        assert world[:, 2].min() >= -0.03 - 1e-6
+    # every kept grasp approaches from above or the side, none from below
+    assert np.all(res.poses[:, 2, 0] <= 0.5)
+    # the same in a tilted, shifted frame (the plane given in that frame)
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    R = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+    t = np.array([0.5, -0.2, 0.1])
+    n = R @ np.array([0.0, 0.0, 1.0])
+    moved = P.detect_grasps(
+        pts @ R.T + t,
+        std,
+        num=NUM,
+        candidate_config=CFG,
+        seed=1,
+        support_plane=(*n, -(n @ (R @ np.array([0, 0, -0.03]) + t))),
+    )
+    assert (
+        abs(moved.filters[P.TABLE_FILTER] - res.filters[P.TABLE_FILTER])
+        <= 0.1 * res.filters[P.TABLE_FILTER]
+    )  # the candidate search itself is equivariant only up to float32
+    d = -(n @ (R @ np.array([0, 0, -0.03]) + t))
+    for pose in moved.poses:
+        world = corners @ pose[:3, :3].T.astype(np.float64) + pose[:3, 3]
+        assert (world @ n + d).min() >= -1e-5
+    with pytest.raises(P.InputError, match="support_plane"):
+        P.detect_grasps(pts, std, support_plane=(0, 0, 0, 1))

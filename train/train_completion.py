@@ -91,8 +91,10 @@ def main(args: Args) -> int:
         meta["validation"] = [json.loads(line) for line in history.read_text().splitlines()]
     save_checkpoint(out["model"], args.train.model_config(), args.out / "export", meta)
     rate = out["steps_run"] / max(out["loop_s"], 1e-9)
-    print(f"step {out['step']}/{out['total_steps']} ({out['steps_run']} steps this run, "
-          f"{rate:.2f} steps/s incl. compile and validation), exported to {args.out / 'export'}")
+    print(
+        f"step {out['step']}/{out['total_steps']} ({out['steps_run']} steps this run, "
+        f"{rate:.2f} steps/s incl. compile and validation), exported to {args.out / 'export'}"
+    )
     return 0
 
 

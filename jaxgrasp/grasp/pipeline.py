@@ -60,6 +60,42 @@ from jaxgrasp.grasp.robust import robust_score, support_quality
 SCORERS = ("antipodal", "gpd", "pointnet")
 DEFAULT_NUM = 15  # the paper: the 15 best grasps of GPD / PointNetGPD are rescored
 POINTNET_FILTER = "pointnet_points"  # filters key: too few points for PointNetGPD
+TABLE_FILTER = "table"  # filters key: the open hand would reach below the support plane
+# The 2F-85's body behind the fingers' base (palm face to coupling, about 0.08 m on the
+# Menagerie model's base and coupler): hands whose body would dip below the table are removed.
+PALM_DEPTH = 0.08
+
+
+def hand_box_corners(geom: HandGeometry, palm_depth: float = PALM_DEPTH) -> np.ndarray:
+    """(8, 3) corners, in the grasp frame, of a box around the open hand: from palm_depth
+    behind the hand base to the fingertips along x, the open fingers' outer faces along y,
+    +-hand_height along z."""
+    x0, x1 = -geom.tcp_depth - palm_depth, geom.hand_depth - geom.tcp_depth
+    y = geom.max_aperture / 2.0 + geom.finger_width
+    return np.array([[x, sy * y, sz * geom.hand_height] for x in (x0, x1) for sy in (-1, 1)
+                     for sz in (-1, 1)], np.float32)  # fmt: skip
+
+
+@jax.jit
+def _above_plane(poses, corners, plane):
+    """(C,) True where every corner of the hand box of each pose lies on the plane's positive
+    side (n . x + d >= 0, n unit)."""
+    world = jnp.einsum("cij,kj->cki", poses[:, :3, :3], corners) + poses[:, None, :3, 3]
+    return jnp.all(world @ plane[:3] + plane[3] >= 0.0, axis=-1)
+
+
+def check_support_plane(plane) -> np.ndarray | None:
+    """(a, b, c, d) of the plane a x + b y + c z + d = 0, (a, b, c) pointing to the object's
+    side, in the cloud's frame and meters -> unit-normal float32 (4,)."""
+    if plane is None:
+        return None
+    p = np.asarray(plane, np.float64).reshape(-1)
+    if p.shape != (4,) or not np.isfinite(p).all() or np.linalg.norm(p[:3]) < 1e-9:
+        raise InputError(f"support_plane: expected 4 finite numbers (a, b, c, d) with (a, b, c) "
+                         f"not zero, got {np.asarray(plane).tolist()}")  # fmt: skip
+    return (p / np.linalg.norm(p[:3])).astype(np.float32)
+
+
 _CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 # Trained scorer weights shipped with the repository (issue 4, section 6).
 DEFAULT_WEIGHTS = {
@@ -338,6 +374,7 @@ def detect_grasps(
     scorer_weights: str | os.PathLike | object | None = None,
     camera_position=None,
     kappa: float = 1.0,
+    support_plane=None,
 ) -> GraspResult:
     """The `num` best grasps of a cloud, rescored by its uncertainty (Algorithm 1).
 
@@ -349,7 +386,11 @@ def detect_grasps(
     score (kappa std). camera_position (3,): normals face it (else away from the centroid)
     and GPD's shadow uses it; leave it None for a completed (all-round) cloud, whose far
     side would get inward normals and fail the antipodal test. key (or seed): candidate
-    sampling, PointNetGPD's resampling, GPD's shadow jitter.
+    sampling, PointNetGPD's resampling, GPD's shadow jitter. support_plane (a, b, c, d): the
+    table, a x + b y + c z + d = 0 with (a, b, c) toward the object, in the cloud's frame
+    (world frame of `jaxgrasp.data`: (0, 0, 1, 0)); hands whose open fingers or body would
+    reach below it are removed (filter "table"). GPD has no such test and proposes grasps
+    from under the table.
     Returns a GraspResult in the input frame; with no valid candidate it is empty and its
     `filters` / `message` say which filter removed them. InputError for bad input or a
     learned scorer without weights.
@@ -365,8 +406,16 @@ def detect_grasps(
     key = jax.random.key(seed) if key is None else key
     k_cand, k_score = jax.random.split(key)
     normals = estimate_cloud_normals(pts, None, cam, k=min(cfg.normals_k, len(pts)))
+    plane = check_support_plane(support_plane)
     cands = grasp_candidates(pts, normals, viewpoint=cam, key=k_cand, config=cfg, geom=geom)
     filters = {name: int(v) for name, v in cands.removed.items()}
+    if plane is not None:
+        above = np.asarray(_above_plane(cands.poses, jnp.asarray(hand_box_corners(geom)),
+                                        jnp.asarray(plane)))  # fmt: skip
+        valid = np.asarray(cands.valid)
+        filters[TABLE_FILTER] = int(np.sum(valid & ~above))
+        removed = {**cands.removed, TABLE_FILTER: jnp.int32(filters[TABLE_FILTER])}
+        cands = dataclasses.replace(cands, valid=jnp.asarray(valid & above), removed=removed)
     scores, ok = score_candidates(scorer, model, pts, normals, cands, k_score, cam)
     if scorer == "pointnet":
         filters[POINTNET_FILTER] = int(np.sum(np.asarray(cands.valid) & ~ok))

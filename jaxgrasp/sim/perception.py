@@ -57,6 +57,11 @@ class Perception:
     message: str
 
 
+# The world frame of the scene: the table top is the plane z = 0 (hands reaching below it are
+# removed before scoring; GPD itself has no such test).
+TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)
+
+
 def camera_pose(scene: Scene) -> np.ndarray:
     """T_world_cam (4, 4) of the wrist camera at the initial pose (OpenCV axes)."""
     return kin.forward_np(scene.camera, initial_pose(scene))
@@ -137,7 +142,7 @@ def grasps_of_view(cloud, T_world_cam, num: int, scorer: str = "antipodal", comp
         result = complete(completion, cloud, jax.random.key(seed), num_samples=NUM_MC_SAMPLES)
         points, std, cam = np.asarray(result.points), np.asarray(result.std), None
     res = detect_grasps(points, std, scorer=scorer, seed=seed, camera_position=cam,
-                        scorer_weights=scorer_weights)  # fmt: skip
+                        scorer_weights=scorer_weights, support_plane=TABLE_PLANE)  # fmt: skip
     k = min(num, len(res))
     poses[:k], widths[:k], valid[:k] = res.poses[:k], res.widths[:k], True
     scores[:k] = res.scores_uncertainty[:k]
