@@ -59,11 +59,14 @@ def _one(preset: str, dtype: str, passes: int, repeats: int) -> dict:
     t = time.perf_counter()
     jax.block_until_ready(vmapped(graphdef, params, pts, keys))
     compile_v = time.perf_counter() - t
+    print(f"{preset} {dtype}: vmapped compile {compile_v:.1f} s", file=sys.stderr, flush=True)
     t = time.perf_counter()
     jax.block_until_ready(single(params, pts, keys[0]))
     compile_s = time.perf_counter() - t
     run_v = timed(lambda: vmapped(graphdef, params, pts, keys), repeats)
     run_s = timed(sequential, max(3, repeats // 5))
+    print(f"{preset} {dtype}: vmapped {run_v * 1e3:.2f} ms, sequential {run_s * 1e3:.1f} ms",
+          file=sys.stderr, flush=True)  # fmt: skip
     # the user-facing call on a raw camera-sized view in meters: FPS to num_input,
     # normalisation and its inverse, the std, all in the one jitted call
     from jaxgrasp.models.inference import complete

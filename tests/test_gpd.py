@@ -21,7 +21,13 @@ import pytest
 from flax import nnx
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.grasp.gpd_image import ImageGeometry, gpd_shadow, grasp_image, grasp_images
+from jaxgrasp.grasp.gpd_image import (
+    ImageGeometry,
+    gpd_shadow,
+    grasp_image,
+    grasp_images,
+    volume_counts,
+)
 from jaxgrasp.grasp.gpd_net import (
     GPDLeNet,
     conv_filter,
@@ -144,6 +150,12 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     hands = (rots, samples, bottoms, centers)
     in_twos = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, batch_size=2)
     np.testing.assert_array_equal(np.asarray(in_twos), batch)
+    # Compacting each grasp's rows to those inside its volume (in order) changes nothing.
+    n_pts, n_sh = (int(np.max(c)) for c in volume_counts(pts, mask, sh, sh_mask, *hands))
+    assert 0 < n_pts < len(pts)
+    compact = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, max_points=n_pts,
+                           max_shadow=max(n_sh, 1))  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(compact), batch)
     for i in range(3):
         one = _image(pts, nrm, mask, sh, sh_mask, rots[i], samples[i], bottoms[i], centers[i])
         np.testing.assert_array_equal(batch[i], np.asarray(one))

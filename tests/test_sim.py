@@ -117,6 +117,17 @@ def test_pose_out_of_reach_is_unreachable(three_grasps):
     assert not o.success[2] and o.cause[2] == "unreachable"
 
 
+def test_planner_skip_flags_out_of_reach_and_collisions(box, box_settled):
+    """feasible_grasps (Table I's planner skip): the centred and the beside grasps can be
+    taken, the far one cannot, nor one whose pre-grasp puts the hand through the table."""
+    from_below = np.stack([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]], axis=1)
+    G = np.stack([grasp([0, 0, 0.095]), grasp([0, 0.12, 0.095]), grasp([0.85, 0, 0.1]),
+                  grasp([0, 0, 0.03], from_below)])  # fmt: skip
+    ok, plan = trials.feasible_grasps(box, box_settled.repeat(len(G), 0), G)
+    assert ok.tolist() == [True, True, False, False]
+    assert not plan.reachable[2]
+
+
 def test_exploding_and_nan_states_are_invalid(box, box_settled, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the NaN warning to ./MUJOCO_LOG.TXT
     q0 = trials._qpos(box, box.q_home[None].repeat(2, 0), box_settled.repeat(2, 0))

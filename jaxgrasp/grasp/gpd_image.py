@@ -29,7 +29,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, UInt8
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, UInt8
 
 from jaxgrasp.errors import InputError
 
@@ -282,7 +282,45 @@ def _check_shapes(points, normals, mask, shadow, shadow_mask, rot, sample) -> No
             raise InputError(f"grasp_image: {name} has shape {tuple(got)}, expected {expected}")
 
 
+def _compact(points, normals, mask, hand, geom, real, size: int):
+    """The first `size` rows (in their order) of the points inside one hand's image volume,
+    and which slots are real. A point outside the volume adds nothing to the image and the
+    order of those inside is kept, so the image of the compacted rows is the same."""
+    _, inside = _cropped_unit(points, mask, *hand, geom, real)
+    idx = jnp.nonzero(inside, size=size, fill_value=0)[0]
+    keep = jnp.arange(size) < jnp.sum(inside)
+    return points[idx], None if normals is None else normals[idx], keep
+
+
 @partial(jax.jit, static_argnames=("geom", "batch_size"))
+def volume_counts(
+    points: Float[ArrayLike, "p 3"],
+    mask: Bool[ArrayLike, " p"],
+    shadow: Float[ArrayLike, "s 3"],
+    shadow_mask: Bool[ArrayLike, " s"],
+    rots: Float[ArrayLike, "g 3 3"],
+    samples: Float[ArrayLike, "g 3"],
+    bottoms: Float[ArrayLike, " g"],
+    centers: Float[ArrayLike, " g"],
+    geom: ImageGeometry = ImageGeometry(),
+    batch_size: int = 64,
+) -> tuple[Int[Array, " g"], Int[Array, " g"]]:
+    """Points and shadow points inside each grasp's image volume, (G,) each: the sizes to
+    pass to `grasp_images` as max_points / max_shadow (their maximum, or a bucket above)."""
+    points, rots = jnp.asarray(points), jnp.asarray(rots)
+    real = jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
+
+    def one(hand):
+        _, ip = _cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)
+        _, is_ = _cropped_unit(jnp.asarray(shadow), jnp.asarray(shadow_mask, bool), *hand, geom,
+                               real)  # fmt: skip
+        return jnp.sum(ip, dtype=jnp.int32), jnp.sum(is_, dtype=jnp.int32)
+
+    hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
+    return jax.lax.map(one, hands, batch_size=batch_size)
+
+
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "max_shadow"))
 def grasp_images(
     points: Float[ArrayLike, "p 3"],
     normals: Float[ArrayLike, "p 3"],
@@ -295,21 +333,33 @@ def grasp_images(
     centers: Float[ArrayLike, " g"],
     geom: ImageGeometry = ImageGeometry(),
     batch_size: int | None = None,
+    max_points: int | None = None,
+    max_shadow: int | None = None,
 ) -> UInt8[Array, "g size size 15"]:
     """`grasp_image` for G grasps sharing one neighbourhood and shadow (GPD's HandSet).
 
     Grasps go `batch_size` at a time through one vmap (lax.map), None = all at once; a
     smaller batch bounds memory (about 40 bytes per point or shadow point per grasp).
+    max_points / max_shadow: first compact each grasp's points (shadow points) to those
+    inside its image volume, in their order, padded to this many: the same images when no
+    grasp has more inside (`volume_counts`), and the sorts and gathers then run over the
+    volume's few hundred points, not the whole cloud. None: every point, as given.
     """
     rots = jnp.asarray(rots)
+    points, normals = jnp.asarray(points), jnp.asarray(normals)
+    mask, shadow = jnp.asarray(mask, bool), jnp.asarray(shadow)
+    shadow_mask = jnp.asarray(shadow_mask, bool)
+    real = jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
     if batch_size is None:
         batch_size = max(rots.shape[0], 1)
 
     def one(hand):
-        rot, sample, bottom, center = hand
-        return grasp_image(
-            points, normals, mask, shadow, shadow_mask, rot, sample, bottom, center, geom
-        )
+        pts, nrm, m, sh, shm = points, normals, mask, shadow, shadow_mask
+        if max_points is not None:
+            pts, nrm, m = _compact(pts, nrm, m, hand, geom, real, max_points)
+        if max_shadow is not None:
+            sh, _, shm = _compact(sh, None, shm, hand, geom, real, max_shadow)
+        return grasp_image(pts, nrm, m, sh, shm, *hand, geom)
 
     hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
     return jax.lax.map(one, hands, batch_size=batch_size)

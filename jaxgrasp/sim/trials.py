@@ -105,6 +105,24 @@ def _stay(plan: GraspPlan, run: np.ndarray, q_view: np.ndarray) -> GraspPlan:
                      plan.error_pos, plan.error_rot, plan.flipped)  # fmt: skip
 
 
+def feasible_grasps(scene: Scene, obj_qpos, grasps) -> tuple[np.ndarray, GraspPlan]:
+    """What a motion planner would accept before trying grasps (N, 4, 4) (world frame) on
+    objects at free-joint qpos (N, 7): IK reaches the pre-grasp, grasp and lifted poses, and
+    the arm at the pre-grasp touches neither the table nor the object. (ok (N,), plan).
+
+    A real system asks its planner for each ranked grasp and moves on to the next when none
+    is found; eval/table1.py does the same so that its precisions measure the grasps, not the
+    arm's reach (docs/sim_protocol.md).
+    """
+    grasps = np.asarray(grasps, np.float64).reshape(-1, 4, 4)
+    if len(grasps) == 0:
+        return np.zeros(0, bool), plan_grasps(scene, np.tile(np.eye(4), (1, 1, 1)))
+    plan = plan_grasps(scene, grasps)
+    start = measure_states(scene, _qpos(scene, plan.q_pre, np.asarray(obj_qpos).reshape(-1, 7)))
+    ok = plan.reachable & ~(start.robot_table | start.robot_object)
+    return ok, plan
+
+
 @dataclass(frozen=True)
 class Execution:
     """Outcomes of B x G grasps (arrays (B, G) flattened to (B * G,) in `outcomes`) and the

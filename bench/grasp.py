@@ -1,0 +1,248 @@
+"""Time the grasp stage (normals, GPD candidates, scorers, Algorithm 1) and Algorithm 1 alone.
+
+  python bench/grasp.py --points 8192 --samples 500 --grasps 15 1000 --repeats 10
+
+The cloud is an evenly sampled built-in object (`--object`, in meters, as a completion gives
+it: no camera, so the GPD images have no shadow channels) with a synthetic per-point std.
+Rows:
+  whole stage   `pipeline.detect_grasps` with the gpd and the pointnet scorer (trained weights
+                as shipped; gpd also needs $JAXGRASP_GPD_ROOT for GPD's conv layers): normals,
+                candidates, scoring, top 15 and Algorithm 1, host transfers included.
+  its parts     normals (`estimate_cloud_normals`), candidates (`grasp_candidates`) and
+                scoring (`score_candidates`: GPD images + LeNet, or closing-region crops +
+                PointNetGPD, on all valid candidates). The whole stage is timed first, from
+                cold: the first scorer's compile time includes normals and candidates, the
+                parts' compile times are what was left to compile.
+  Algorithm 1   `rescore.rescore` (the public call: input checks, then the jitted masked
+                reduction) and `rescore.rescore_arrays` (the jitted reduction alone) for each
+                --grasps count against the whole cloud.
+Compile time = first call minus the median of the next --repeats calls (trace + XLA compile of
+every shape the call meets); run time = that median, each call ended by block_until_ready.
+On a shared CPU each row first waits (up to --max-wait-s) until other jobs use at most
+--max-busy of the CPUs; the largest share seen is printed.
+Targets (issue brief): whole stage < 50 ms on an H100, Algorithm 1 for 15 grasps < 1 ms; "met"
+is left blank where the target is for another device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import os
+import statistics
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp.data.procedural import make_builtin
+from jaxgrasp.data.views import complete_cloud
+from jaxgrasp.errors import InputError
+from jaxgrasp.grasp.candidates import estimate_cloud_normals, grasp_candidates
+from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, contact_points
+from jaxgrasp.grasp.pipeline import (
+    DEFAULT_NUM,
+    DETECTION_CONFIG,
+    detect_grasps,
+    load_scorer,
+    score_candidates,
+)
+from jaxgrasp.grasp.rescore import default_w_u, rescore, rescore_arrays
+from jaxgrasp.ops.transforms import random_rotation
+
+TARGET_STAGE_MS, TARGET_STAGE_DEVICE = 50.0, "H100"  # whole grasp stage, issue brief
+TARGET_RESCORE_MS = 1.0  # Algorithm 1 for 15 grasps, any device, issue brief
+TARGET_RESCORE_GRASPS = 15
+FAR_STD_M = (0.002, 0.006)  # the paper's std on the far side of objects (DESIGN.md 1.3)
+
+
+def _block(x):
+    return jax.block_until_ready(x)
+
+
+def cpu_busy(seconds: float = 1.0) -> float:
+    """Share of all CPUs busy over `seconds` (/proc/stat; 0 where it cannot be read)."""
+
+    def read():
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        return v[3] + v[4], sum(v)  # idle + iowait, all
+
+    try:
+        idle0, all0 = read()
+        time.sleep(seconds)
+        idle1, all1 = read()
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return 1.0 - (idle1 - idle0) / max(all1 - all0, 1)
+
+
+def wait_for_quiet(max_busy: float, max_wait_s: float) -> float:
+    """Wait (at most max_wait_s) until other jobs keep at most max_busy of the CPUs busy;
+    returns the last share seen."""
+    deadline = time.monotonic() + max_wait_s
+    busy = cpu_busy()
+    while busy > max_busy and time.monotonic() < deadline:
+        time.sleep(5.0)
+        busy = cpu_busy()
+    return busy
+
+
+@dataclasses.dataclass
+class Timer:
+    """timer(fn) -> ((compile s, median run s), fn's result): first call minus the median of
+    `repeats` more calls, each ended by block_until_ready; first waits for a quiet CPU (`busy`
+    keeps the share other jobs used then)."""
+
+    repeats: int
+    max_busy: float
+    max_wait_s: float
+    busy: list = dataclasses.field(default_factory=list)
+
+    def __call__(self, fn) -> tuple[float, float]:
+        self.busy.append(wait_for_quiet(self.max_busy, self.max_wait_s))
+        t0 = time.perf_counter()
+        out = _block(fn())
+        first = time.perf_counter() - t0
+        runs = []
+        for _ in range(self.repeats):
+            t0 = time.perf_counter()
+            out = _block(fn())
+            runs.append(time.perf_counter() - t0)
+        run = statistics.median(runs)
+        return (max(first - run, 0.0), run), out
+
+
+def make_cloud(name: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """n surface points of a built-in object (m) and a std that is 0 on the side facing +x
+    (the seen side of a completion) and FAR_STD_M elsewhere."""
+    pts = complete_cloud(make_builtin(name), n).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    far = pts[:, 0] < np.median(pts[:, 0])
+    std = np.where(far, rng.uniform(*FAR_STD_M, n), 0.0).astype(np.float32)
+    return pts, std
+
+
+def random_grasps(points, g: int, seed: int):
+    """g grasps (scores, contact points (g, 8, 3)) at random cloud points, random rotations."""
+    keys = jax.random.split(jax.random.key(seed), g + 2)
+    rot = jax.vmap(random_rotation)(keys[2:])
+    idx = jax.random.choice(keys[0], points.shape[0], (g,), replace=g > points.shape[0])
+    T = jnp.zeros((g, 4, 4)).at[:, :3, :3].set(rot).at[:, :3, 3].set(points[idx]).at[:, 3, 3].set(1)
+    widths = jnp.full((g,), 0.05, jnp.float32)
+    scores = jax.random.normal(keys[1], (g,))
+    return scores, contact_points(T, widths, ROBOTIQ_2F85)
+
+
+def stage_rows(points, std, scorers, config, timer, seed):
+    """Rows (name, G, compile s, run s, note): the whole stage per scorer, timed first from
+    cold (the first one compiles normals and candidates too), then its parts."""
+    k_cand, k_score = jax.random.split(jax.random.key(seed))  # as detect_grasps splits seed
+    rows, models, n_valid = [], {}, 0
+    for scorer in scorers:
+        try:
+            models[scorer] = load_scorer(scorer)
+        except InputError as e:
+            rows.append((f"{scorer}: skipped", None, float("nan"), float("nan"), str(e)))
+            continue
+        whole = partial(
+            detect_grasps, points, std, scorer=scorer, seed=seed, scorer_weights=models[scorer],
+            candidate_config=config,
+        )  # fmt: skip
+        times, result = timer(whole)
+        n_valid = result.num_valid
+        note = f"{n_valid} valid candidates scored, top {len(result)} rescored"
+        rows.append((f"**whole stage ({scorer})**", DEFAULT_NUM, *times, note))
+    times, normals = timer(partial(estimate_cloud_normals, points, k=config.normals_k))
+    rows.append(("normals", None, *times, f"k = {config.normals_k}"))
+    times, cands = timer(partial(grasp_candidates, points, normals, key=k_cand, config=config))
+    rows.append(("candidates", None, *times, f"{config.num_samples} samples"))
+    for scorer, model in models.items():
+        score = partial(score_candidates, scorer, model, points, normals, cands, k_score)
+        rows.append((f"scoring ({scorer})", n_valid, *timer(score)[0], "all valid candidates"))
+    return rows
+
+
+def rescore_rows(points, std, grasp_counts, timer, seed):
+    """Rows for Algorithm 1 alone: the public `rescore` and the jitted `rescore_arrays`."""
+    rows, w_u = [], default_w_u("gpd")
+    point_mask = jnp.ones(points.shape[0], bool)
+    for g in grasp_counts:
+        scores, cps = random_grasps(points, g, seed)
+        checked = partial(rescore, scores, cps, points, std, w_u)
+        core = partial(
+            rescore_arrays, scores, cps, points, std, jnp.float32(w_u), point_mask,
+            jnp.ones(g, bool),
+        )  # fmt: skip
+        rows.append(("Algorithm 1 `rescore`", g, *timer(checked)[0], "with input checks"))
+        rows.append(("Algorithm 1 `rescore_arrays`", g, *timer(core)[0], "jitted core"))
+    return rows
+
+
+def _target(name: str, g, run_s: float, device_kind: str) -> tuple[str, str]:
+    if name.startswith("**whole"):
+        met = "" if TARGET_STAGE_DEVICE not in device_kind else _yes(run_s * 1e3 < TARGET_STAGE_MS)
+        return f"< {TARGET_STAGE_MS:.0f} ms ({TARGET_STAGE_DEVICE})", met
+    if name.startswith("Algorithm 1") and g == TARGET_RESCORE_GRASPS:
+        return f"< {TARGET_RESCORE_MS:.0f} ms", _yes(run_s * 1e3 < TARGET_RESCORE_MS)
+    return "", ""
+
+
+def _yes(ok: bool) -> str:
+    return "yes" if ok else "**no**"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--object", default="mug", help="built-in object to sample (default mug)")
+    p.add_argument("--points", type=int, default=8192, help="cloud size (default 8192)")
+    p.add_argument("--samples", type=int, default=DETECTION_CONFIG.num_samples,
+                   help="candidate samples (default: the pipeline's, GPD's 500)")  # fmt: skip
+    p.add_argument("--grasps", type=int, nargs="+", default=[15, 1000],
+                   help="grasp counts for Algorithm 1 alone (default 15 1000)")  # fmt: skip
+    p.add_argument("--scorers", nargs="+", default=["gpd", "pointnet"],
+                   choices=["antipodal", "gpd", "pointnet"])  # fmt: skip
+    p.add_argument("--repeats", type=int, default=10, help="timed calls after the first")
+    p.add_argument(
+        "--max-busy",
+        type=float,
+        default=0.1,
+        help="before each row wait until other jobs use at most this share of the CPUs",
+    )
+    p.add_argument(
+        "--max-wait-s",
+        type=float,
+        default=120.0,
+        help="longest wait for that before timing anyway, on a CPU (default 120)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    if a.repeats < 1 or a.points < 16 or a.samples < 1 or min(a.grasps) < 1:
+        p.error("--repeats, --samples and --grasps must be >= 1, --points >= 16")
+    points, std = (jnp.asarray(x) for x in make_cloud(a.object, a.points, a.seed))
+    config = dataclasses.replace(DETECTION_CONFIG, num_samples=a.samples)
+    dev = jax.devices()[0]
+    # Other jobs on a shared CPU skew CPU timings; on an accelerator only measure them.
+    timer = Timer(a.repeats, a.max_busy, a.max_wait_s if dev.platform == "cpu" else 0.0)
+    load = os.getloadavg()
+    rows = stage_rows(points, std, a.scorers, config, timer, a.seed)
+    rows += rescore_rows(points, std, a.grasps, timer, a.seed)
+    busy_after = cpu_busy()
+    print(f"grasp stage on `{a.object}`, {a.points} points; {dev.platform}: {dev.device_kind}; "
+          f"JAX {jax.__version__}; {datetime.date.today().isoformat()}; median of {a.repeats} "
+          f"calls; {os.cpu_count()} CPUs busy with other jobs before each row: max "
+          f"{max(timer.busy):.0%}, after the run {busy_after:.0%}; load average before "
+          f"{load[0]:.2f} / {load[1]:.2f} (1 / 5 min)\n")  # fmt: skip
+    print("| what | device | grasps | compile (s) | run (ms) | target | met | note |")
+    print("|---|---|---:|---:|---:|---|---|---|")
+    for name, g, comp, run, note in rows:
+        target, met = _target(name, g, run, dev.device_kind)
+        print(f"| {name} | {dev.device_kind} | {'' if g is None else g} | {comp:.2f} "
+              f"| {run * 1e3:.3f} | {target} | {met} | {note} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""Grasp-trial throughput: env-steps per second and trials per minute, MJX against MuJoCo's C.
+
+  python bench/sim.py --objects 025_mug 003_cracker_box --worlds 1024 4096 --impl jax
+  python bench/sim.py --objects box --worlds 64 --impl c            # a CPU, no YCB data
+
+Each world is one grasp execution of a real trial (docs/sim_protocol.md): the object at a
+random settled pose on the table (`trials.random_placement`, then `trials.settle`, one
+settle per --placements, tiled), a top grasp over its centre of mass (approach straight
+down, closing across the object's narrower side, TCP 2.5 cm below the top), planned by the
+batched IK, then the first --steps steps of its phase controls (pregrasp, approach, close,
+lift, hold: 2600 steps in all) through `engines.rollout`. Contacts are those of the real
+scene: arm capsules, the 2F-85's boxes and pads, the table and every hull of the object.
+
+  compile   first call minus the next (impl jax: trace + XLA compile of the vmapped scan)
+  run       median of --repeats calls after the first, ended by the copy back to the host
+  steps/s   worlds x steps / run;  trials/min: a trial is 5 grasps of 2600 steps, so
+            60 x worlds / 5 / (run x 2600 / steps)
+
+--c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
+the same run, so the ratio is measured side by side. Target (issue brief): >= 300 k
+env-steps/s at 4096 worlds with a YCB object on an H100.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import statistics
+import time
+
+import numpy as np
+
+TOP_DOWN = np.stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
+STEPS_PER_GRASP = 2600
+GRASPS_PER_TRIAL = 5
+
+
+def top_grasp(scene, obj7) -> np.ndarray:
+    """A top grasp (4, 4) over the settled object's centre, closing across its narrow side."""
+    from jaxgrasp.sim.trials import object_pose
+
+    T = object_pose(obj7)
+    pts = np.asarray(scene.obj.mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    ext = hi[:2] - lo[:2]
+    c = 0.5 * (lo + hi)
+    yaw = 0.0 if ext[1] <= ext[0] else np.pi / 2  # close along the shorter horizontal side
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    G = np.eye(4)
+    G[:3, :3] = Rz @ TOP_DOWN
+    G[:3, 3] = [c[0], c[1], max(hi[2] - 0.025, 0.02)]
+    return G
+
+
+def make_worlds(scene, n: int, placements: int, seed: int):
+    """(qpos0 (n, nq), controls (n, T, nu), record) of n grasp executions."""
+    from jaxgrasp.sim.arm import plan_grasps
+    from jaxgrasp.sim.phases import PHASES, grasp_controls, schedule
+    from jaxgrasp.sim.trials import _qpos, random_placement, settle
+
+    rng = np.random.default_rng(seed)
+    k = min(n, placements)
+    placed = np.stack([random_placement(scene, rng) for _ in range(k)])
+    obj7, bad = settle(scene, placed, "c")
+    obj7 = obj7[~bad] if (~bad).any() else obj7
+    grasps = np.stack([top_grasp(scene, q) for q in obj7])
+    plan = plan_grasps(scene, grasps)
+    idx = np.resize(np.arange(len(obj7)), n)
+    ctrl = grasp_controls(scene, plan)[idx]
+    qpos0 = _qpos(scene, plan.q_pre[idx], obj7[idx])
+    sch = schedule(scene)
+    return qpos0, ctrl, [sch.ends[p] for p in PHASES], float(plan.reachable.mean())
+
+
+def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int):
+    from jaxgrasp.sim import engines
+
+    c = np.ascontiguousarray(ctrl[:, :steps])
+    qvel = np.zeros((len(qpos0), scene.model.nv))
+    times = []
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        out = engines.rollout(scene, qpos0, qvel, c, [steps], impl)
+        times.append(time.perf_counter() - t)
+    run = statistics.median(times[1:]) if repeats else times[0]
+    return max(times[0] - run, 0.0), run, float(out.invalid.mean())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--objects", nargs="+", default=["025_mug", "003_cracker_box"])
+    p.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096])
+    p.add_argument("--impl", default="jax", choices=["jax", "warp", "c"])
+    p.add_argument("--steps", type=int, default=STEPS_PER_GRASP,
+                   help="steps of each grasp's controls to time (default: all 2600)")  # fmt: skip
+    p.add_argument("--c-worlds", type=int, default=0,
+                   help="also time impl c on this many of the same worlds (0: skip)")  # fmt: skip
+    p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    if not 1 <= a.steps <= STEPS_PER_GRASP:
+        p.error(f"--steps must be in 1..{STEPS_PER_GRASP}")
+
+    import jax
+    import mujoco
+
+    from jaxgrasp.sim.scene import scene_for
+
+    dev = jax.devices()[0]
+    rows = []
+    for name in a.objects:
+        scene = scene_for(name)
+        hulls = len(scene.obj.hulls)
+        qpos0, ctrl, _, reach = make_worlds(scene, max(a.worlds + [a.c_worlds]), a.placements,
+                                            a.seed)  # fmt: skip
+        for n in a.worlds:
+            comp, run, bad = time_rollout(scene, qpos0[:n], ctrl[:n], a.steps, a.impl, a.repeats)
+            rows.append((name, hulls, a.impl, n, comp, run, bad, reach))
+            print(f"  {name} {a.impl} {n}: compile {comp:.1f} s, run {run:.2f} s", flush=True)
+        if a.c_worlds:
+            comp, run, bad = time_rollout(scene, qpos0[: a.c_worlds], ctrl[: a.c_worlds],
+                                          a.steps, "c", a.repeats)  # fmt: skip
+            rows.append((name, hulls, "c", a.c_worlds, comp, run, bad, reach))
+            print(f"  {name} c {a.c_worlds}: run {run:.2f} s", flush=True)
+    where = dev.device_kind if a.impl != "c" else "CPU"
+    print(f"\ngrasp executions, {a.steps} steps each (dt 0.002 s); {where}; impl c on "
+          f"{os.cpu_count()} CPU threads; MuJoCo {mujoco.__version__}, JAX {jax.__version__}; "
+          f"{datetime.date.today().isoformat()}\n")  # fmt: skip
+    print("| object | hulls | impl | worlds | compile (s) | run (s) | env-steps/s "
+          "| trials/min | invalid | ratio to c |")  # fmt: skip
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    c_rate = {r[0]: r[3] * a.steps / r[5] for r in rows if r[2] == "c"}
+    for name, hulls, impl, n, comp, run, bad, _ in rows:
+        rate = n * a.steps / run
+        tpm = 60 * n / GRASPS_PER_TRIAL / (run * STEPS_PER_GRASP / a.steps)
+        ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
+        print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
+              f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
+    reach = {r[0]: r[7] for r in rows}
+    print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
+
+
+if __name__ == "__main__":
+    main()

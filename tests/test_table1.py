@@ -1,0 +1,79 @@
+"""eval/table1.py's ranking, planner skip and statistics, on hand-made candidate sets."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "eval" / "table1.py"
+_spec = importlib.util.spec_from_file_location("table1", _PATH)
+table1 = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(table1)
+
+K = table1.NUM_CANDIDATES
+
+
+def _data(score, std_sum, valid, robust=None):
+    p = "gpd/mc/"
+    return {
+        p + "score": np.asarray(score, float)[None],
+        p + "std_sum": np.asarray(std_sum, float)[None],
+        p + "std_sum_surface": np.zeros((1, K)),
+        p + "valid": np.asarray(valid, bool)[None],
+        p + "robust": (np.zeros(K) if robust is None else np.asarray(robust, float))[None],
+    }
+
+
+def test_algorithm1_ranking_and_planner_skip():
+    score = np.linspace(1.0, 0.0, K)  # candidate 0 best by S
+    std_sum = np.zeros(K)
+    std_sum[0] = 1.0  # ... but it sits on uncertain points
+    valid = np.ones(K, bool)
+    valid[-1] = False  # padding
+    data = _data(score, std_sum, valid)
+    feasible = {"gpd/mc": np.ones((1, K), bool)}
+    by_s = dict(name="s", scorer="gpd", source="mc", rank="point", w_u=0.0, main=False)
+    ours = dict(by_s, w_u=10.0)
+    assert table1.select(data, feasible, by_s)[0].tolist() == [0, 1, 2, 3, 4]
+    # S' = S - 10 * std_sum sends candidate 0 to the last valid place: it is not in the top 5.
+    assert table1.select(data, feasible, ours)[0].tolist() == [1, 2, 3, 4, 5]
+    # The planner skips what the arm cannot take; the next ranked ones fill in.
+    feasible["gpd/mc"][0, [1, 3]] = False
+    assert table1.select(data, feasible, ours)[0].tolist() == [2, 4, 5, 6, 7]
+    # Fewer than five feasible: the rest are -1 (counted as no_grasp failures).
+    feasible["gpd/mc"][0, 4:] = False
+    assert table1.select(data, feasible, ours)[0].tolist() == [2, 0, -1, -1, -1]
+
+
+def test_robust_ranking_uses_the_robust_score():
+    robust = np.arange(K, dtype=float)  # the last is best
+    data = _data(np.zeros(K), np.zeros(K), np.ones(K, bool), robust)
+    m = dict(name="r", scorer="gpd", source="mc", rank="robust", w_u=0.0, main=True)
+    picked = table1.select(data, {"gpd/mc": np.ones((1, K), bool)}, m)[0]
+    assert picked.tolist() == [K - 1, K - 2, K - 3, K - 4, K - 5]
+
+
+def test_wilson_interval():
+    lo, hi = table1.wilson(5, 10)
+    assert lo < 0.5 < hi and lo == pytest.approx(1 - hi)
+    assert table1.wilson(0, 10)[0] == 0.0 and table1.wilson(10, 10)[1] == 1.0
+    assert table1.wilson(0, 0) == (0.0, 1.0)
+
+
+def test_summary_precisions_and_bootstrap():
+    # object a: 2 trials, first grasps succeed, 6 of 10 grasps; object b: nothing succeeds.
+    a = [[1, 1, 1, 0, 0], [1, 0, 1, 0, 0]]
+    b = [[0] * 5, [0] * 5]
+    m = dict(name="gpd", scorer="gpd", source="partial", rank="score", w_u=0.0, main=True)
+    done = {
+        "a": {"methods": {"gpd": {"success": a, "causes": {"dropped": 4}}}},
+        "b": {"methods": {"gpd": {"success": b, "causes": {"empty_close": 10}}}},
+    }
+    s = table1.summarise(done, [m])["gpd"]
+    assert s["objects"]["a"]["p1"] == 1.0 and s["objects"]["a"]["p5"] == 0.5
+    assert s["objects"]["b"]["p5"] == 0.0
+    assert s["p1"] == 0.5 and s["p5"] == 0.25
+    lo, hi = s["p5_ci"]
+    assert 0.2 <= lo <= 0.25 <= hi <= 0.3
+    assert s["causes"] == {"dropped": 4, "empty_close": 10}
