@@ -22,6 +22,7 @@ from flax import nnx
 
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.gpd_image import (
+    ORDERS,
     ImageGeometry,
     gpd_shadow,
     grasp_image,
@@ -156,6 +157,10 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     compact = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, max_points=n_pts,
                            max_shadow=max(n_sh, 1))  # fmt: skip
     np.testing.assert_array_equal(np.asarray(compact), batch)
+    # Both evaluation orders of the per-pixel running updates give the same bits.
+    for order in ORDERS:
+        again = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, order=order)
+        np.testing.assert_array_equal(np.asarray(again), batch)
     for i in range(3):
         one = _image(pts, nrm, mask, sh, sh_mask, rots[i], samples[i], bottoms[i], centers[i])
         np.testing.assert_array_equal(batch[i], np.asarray(one))

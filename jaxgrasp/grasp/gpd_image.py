@@ -164,7 +164,41 @@ def _per_pixel_scan(step, vals, seg, init):
     return jax.lax.while_loop(lambda c: c[0] < counts.max(), body, (jnp.int32(0), init))[1]
 
 
-def _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, num_pixels: int, real):
+def _segment_scan(step, vals, seg, init):
+    """`_per_pixel_scan`'s result by one sequential pass over the points in pixel order.
+
+    Point j of a projection continues its pixel's state (its rank k = j - the pixel's start)
+    or, at a pixel's first point, starts from `init`; each pixel's final state is the one
+    after its last point. The same steps in the same order as `_per_pixel_scan`, so the
+    same bits, but the work is one step per point instead of one per pixel and per point of
+    the fullest pixel: the faster order on a CPU.
+    """
+    _, starts, counts = seg
+    n = vals.shape[1]
+    npix = counts.shape[1]
+    # pixel of every sorted position: the pixel whose [start, start + count) holds it
+    ends = starts + counts
+    pos = jnp.arange(n, dtype=jnp.int32)
+    pix = jax.vmap(lambda e: jnp.searchsorted(e, pos, side="right"))(ends)  # (3, n)
+    pix_c = jnp.minimum(pix, npix - 1)
+    rank = pos[None] - jnp.take_along_axis(starts, pix_c, axis=1)
+    zero = jnp.zeros_like(init[:, 0])
+
+    def body(state, x):
+        v, k = x
+        first = (k == 0).reshape(k.shape + (1,) * (state.ndim - 1))
+        new = step(jnp.where(first, zero, state), v, k)
+        return new, new
+
+    _, out = jax.lax.scan(body, zero, (jnp.moveaxis(vals, 1, 0), rank.T))
+    out = jnp.moveaxis(out, 0, 1)  # (3, n, ...)
+    last = jnp.clip(ends - 1, 0, n - 1)
+    final = jax.vmap(lambda o, i: o[i])(out, last)
+    hit = (counts > 0).reshape(counts.shape + (1,) * (final.ndim - 2))
+    return jnp.where(hit, final, init)
+
+
+def _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, num_pixels: int, real, order: str):
     """Per-pixel sequential accumulations of all projections (GPD's createNormalsImage,
     createDepthImage and createShadowImage loops).
 
@@ -186,9 +220,10 @@ def _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, num_pixels: int, real):
     def shadow_step(state, value, k):
         return _running_mean_step(state, value, k, real)
 
+    scan = _segment_scan if order == "points" else _per_pixel_scan
     zeros = jnp.zeros((NUM_PROJECTIONS, num_pixels), jnp.float32)
-    pts = _per_pixel_scan(point_step, vals_p, seg_p, jnp.zeros((*zeros.shape, 4), jnp.float32))
-    savg = _per_pixel_scan(shadow_step, take(dep_s, order_s), seg_s, zeros)
+    pts = scan(point_step, vals_p, seg_p, jnp.zeros((*zeros.shape, 4), jnp.float32))
+    savg = scan(shadow_step, take(dep_s, order_s), seg_s, zeros)
     return pts[..., :3], pts[..., 3], savg
 
 
@@ -217,6 +252,7 @@ def grasp_image(
     bottom: Float[ArrayLike, ""],
     center: Float[ArrayLike, ""],
     geom: ImageGeometry = ImageGeometry(),
+    order: str | None = None,
 ) -> UInt8[Array, "size size 15"]:
     """GPD's 15-channel grasp image of one grasp (Image15ChannelsStrategy::createImage).
 
@@ -227,7 +263,12 @@ def grasp_image(
     Geometry runs in the widest float dtype of points/rot (float64 only under x64).
     Returns uint8 (size, size, 15), channel 5 * projection + [nx, ny, nz, depth, shadow];
     all zeros when nothing lies in the volume. Pure; vmap it over grasps.
+    order: how GPD's per-pixel running updates are evaluated, with the same result bit for
+    bit: "pixels" (every pixel in parallel, one step per point of the fullest pixel: for
+    GPUs), "points" (one sequential pass over the points in pixel order: for CPUs); None
+    picks by the default backend.
     """
+    order = _order(order)
     points, rot = jnp.asarray(points), jnp.asarray(rot)
     _check_shapes(points, normals, mask, shadow, shadow_mask, rot, sample)
     real = jnp.promote_types(jnp.promote_types(points.dtype, rot.dtype), jnp.float32)
@@ -237,7 +278,7 @@ def grasp_image(
     dep_s, seg_s = _streams(*_cropped_unit(shadow, shadow_mask, *hand, geom, real), size, real)
     n_hand = _hand_frame(jnp.asarray(normals), rot, jnp.zeros((3,), real), real)
     abs_n = jnp.abs(n_hand).astype(jnp.float32)
-    nrm, davg, savg = _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, size * size, real)
+    nrm, davg, savg = _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, size * size, real, order)
 
     hit_p, hit_s = seg_p[2] > 0, seg_s[2] > 0
     depth = jnp.where(hit_p, (1.0 - davg.astype(real)).astype(jnp.float32), 0.0)
@@ -248,6 +289,17 @@ def grasp_image(
         for img in (nrm[i], depth[i][:, None], shade[i][:, None]):
             groups.append(_dilate_normalise_u8(img.reshape(size, size, -1), real))
     return jnp.concatenate(groups, axis=-1)
+
+
+ORDERS = ("pixels", "points")
+
+
+def _order(order: str | None) -> str:
+    if order is None:
+        return "points" if jax.default_backend() == "cpu" else "pixels"
+    if order not in ORDERS:
+        raise InputError(f"order must be one of {ORDERS} or None, got {order!r}")
+    return order
 
 
 def _cropped_unit(points, mask, rot, sample, bottom, center, geom, real):
@@ -320,7 +372,7 @@ def volume_counts(
     return jax.lax.map(one, hands, batch_size=batch_size)
 
 
-@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "max_shadow"))
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "max_shadow", "order"))
 def grasp_images(
     points: Float[ArrayLike, "p 3"],
     normals: Float[ArrayLike, "p 3"],
@@ -335,6 +387,7 @@ def grasp_images(
     batch_size: int | None = None,
     max_points: int | None = None,
     max_shadow: int | None = None,
+    order: str | None = None,
 ) -> UInt8[Array, "g size size 15"]:
     """`grasp_image` for G grasps sharing one neighbourhood and shadow (GPD's HandSet).
 
@@ -344,7 +397,9 @@ def grasp_images(
     inside its image volume, in their order, padded to this many: the same images when no
     grasp has more inside (`volume_counts`), and the sorts and gathers then run over the
     volume's few hundred points, not the whole cloud. None: every point, as given.
+    order: see `grasp_image` (same images either way).
     """
+    order = _order(order)
     rots = jnp.asarray(rots)
     points, normals = jnp.asarray(points), jnp.asarray(normals)
     mask, shadow = jnp.asarray(mask, bool), jnp.asarray(shadow)
@@ -359,7 +414,7 @@ def grasp_images(
             pts, nrm, m = _compact(pts, nrm, m, hand, geom, real, max_points)
         if max_shadow is not None:
             sh, _, shm = _compact(sh, None, shm, hand, geom, real, max_shadow)
-        return grasp_image(pts, nrm, m, sh, shm, *hand, geom)
+        return grasp_image(pts, nrm, m, sh, shm, *hand, geom, order)
 
     hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
     return jax.lax.map(one, hands, batch_size=batch_size)
