@@ -13,12 +13,13 @@ against `gripper.GPD_2F85_REFERENCE`) and the same number of samples:
                  (its std::set comparator, "differs in x, y or z", is not a strict weak order,
                  so a repeat is caught only next to its twin in the tree); they weigh in its
                  normals and frames but add no geometry. Not timed on either side.
-  normals        `estimate_cloud_normals` (k nearest neighbours) facing the run's camera; for
-                 the full clouds GPD's camera is the object's centre and GPD then reverses all
-                 normals (its `centered_at_origin`), so we do the same.
+  normals        `estimate_cloud_normals` (--normals: radius, GPD's 3 cm PCA; or knn, k
+                 nearest neighbours) facing the run's camera; for the full clouds GPD's
+                 camera is the object's centre and GPD then reverses all normals (its
+                 `centered_at_origin`), so we do the same.
   candidates     `grasp_candidates` with GPD's search parameters, GPD's aperture filter and no
                  antipodal filter (as GPD's detector), `--samples` random samples.
-  images         GPD's 15-channel images (`gpd_image.grasp_images`) of the valid candidates,
+  images         GPD's 15-channel images (`gpd_image.hand_images`) of the valid candidates,
                  padded to a power of two as the pipeline does, plus the shadow points
                  (`gpd_shadow` from the camera; none for full clouds: the pipeline's rule for
                  all-round clouds). GPD: its descriptor extraction.
@@ -49,8 +50,10 @@ local frames and the hand search can differ; "own sample" matches each GPD candi
 against our hands of its sample; those are then split by our local frame's curvature axis:
 within 2 deg of GPD's (up to sign), then of GPD's sign or flipped (an eigenvector's sign is
 arbitrary; a flipped axis mirrors the hand, and GPD's finger search is not mirror-symmetric).
-Rows "3 cm" use GPD's normal estimate instead of ours (PCA over a 3 cm radius, GPD's
-normals_radius; scipy, a diagnostic reference, not timed). Target: >= 80 % of GPD's found.
+Rows "ours" use our default normals (k = 16 nearest neighbours, what the trained scorers
+saw); rows "3 cm" GPD's estimate (PCA over a 3 cm radius, GPD's normals_radius), computed by
+`estimate_cloud_normals(radius=0.03)`, which --normals radius (the default) also times.
+Target: >= 80 % of GPD's found.
 """
 
 from __future__ import annotations
@@ -77,7 +80,7 @@ from jaxgrasp.grasp.candidates import (
     gpd_hand_frames,
     grasp_candidates,
 )
-from jaxgrasp.grasp.gpd_image import gpd_shadow, grasp_images
+from jaxgrasp.grasp.gpd_image import gpd_shadow, hand_images
 from jaxgrasp.grasp.gpd_net import GPD_ROOT_ENV, gpd_score
 from jaxgrasp.grasp.gripper import GPD_2F85_REFERENCE, ROBOTIQ_2F85, HandGeometry
 from jaxgrasp.grasp.pipeline import load_scorer
@@ -204,19 +207,10 @@ def our_normals(points, camera, full: bool, k: int):
 
 
 def radius_normals(points, camera, full: bool, radius: float = GPD_NORMALS_RADIUS_M):
-    """GPD's normals (PCL NormalEstimation: PCA over a radius, facing the camera), scipy."""
-    p = points.astype(np.float64)
-    nbrs = cKDTree(p).query_ball_point(p, radius)
-    owner = np.repeat(np.arange(len(p)), [len(x) for x in nbrs])
-    q = p[np.concatenate(nbrs)]
-    count = np.bincount(owner, minlength=len(p))[:, None]
-    mean = np.stack([np.bincount(owner, q[:, i], len(p)) for i in range(3)], -1) / count
-    outer = np.stack([np.bincount(owner, q[:, i] * q[:, j], len(p))
-                      for i in range(3) for j in range(3)], -1).reshape(-1, 3, 3)  # fmt: skip
-    cov = outer / count[:, :, None] - mean[:, :, None] * mean[:, None, :]
-    n = np.linalg.eigh(cov)[1][:, :, 0]
-    n *= np.where(np.sum(n * (camera - p), axis=1) < 0, -1.0, 1.0)[:, None]
-    return (-n if full else n).astype(np.float32)
+    """GPD's normals (PCL NormalEstimation: PCA over a radius, facing the camera) by our
+    `estimate_cloud_normals(radius=...)`; on full clouds reversed as GPD's centered_at_origin."""
+    n = estimate_cloud_normals(points, None, camera, radius=radius)
+    return -n if full else n
 
 
 def _padded(idx: np.ndarray) -> np.ndarray:
@@ -234,7 +228,10 @@ def time_stages(points, camera, full, samples, key, model, args) -> dict:
         return timed(fn, args.repeats, args.stage_budget_s)
 
     out = {}
-    out["normals"], normals = t(lambda: our_normals(points, camera, full, args.normals_k))
+    if args.normals == "radius":
+        out["normals"], normals = t(lambda: radius_normals(points, camera, full))
+    else:
+        out["normals"], normals = t(lambda: our_normals(points, camera, full, args.normals_k))
     config = CandidateConfig(num_samples=samples, filter_antipodal=False)
     cand = lambda: grasp_candidates(points, normals, key=key, config=config, geom=args.geom)
     out["candidates"], cands = t(cand)
@@ -252,8 +249,8 @@ def time_stages(points, camera, full, samples, key, model, args) -> dict:
                   else gpd_shadow(points, camera[None], seed=0).astype(np.float32))  # fmt: skip
         shadow = np.concatenate([shadow, np.zeros((MIN_BUCKET, 3), np.float32)])
         shadow_mask = np.arange(len(shadow)) < len(shadow) - MIN_BUCKET
-        return grasp_images(points, normals, mask, shadow, shadow_mask, *hands,
-                            batch_size=IMAGE_BATCH)  # fmt: skip
+        return hand_images(points, normals, mask, shadow, shadow_mask, *hands,
+                           batch_size=IMAGE_BATCH)  # fmt: skip
 
     out["images"], imgs = t(images)
     out["classification"] = t(lambda: gpd_score(model, imgs))[0]
@@ -536,6 +533,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "CPUs (default 0.1)")  # fmt: skip
     p.add_argument("--max-wait-s", type=float, default=900.0,
                    help="longest wait for that before timing anyway (default 900)")  # fmt: skip
+    p.add_argument("--normals", default="radius", choices=["radius", "knn"],
+                   help="timed normals: GPD's 3 cm PCA (default) or k neighbours")  # fmt: skip
     p.add_argument("--normals-k", type=int, default=CandidateConfig.normals_k,
                    help="neighbours of our normals (default: the library's)")  # fmt: skip
     p.add_argument("--pos-tol", type=float, default=0.01, help="position tolerance, m")

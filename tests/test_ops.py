@@ -242,6 +242,31 @@ def test_normals_on_tilted_plane():
     assert np.all(np.asarray(normals)[~mask] == 0) and np.all(np.asarray(curv)[mask] < 1e-5)
 
 
+def test_radius_normals_match_a_kdtree_pca():
+    """PCA over every point within r (GPD's normals): a KD-tree reference in float64, on a
+    sphere far from the origin (the moments must stay well conditioned there)."""
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(3000, 3))
+    pts = d / np.linalg.norm(d, axis=1, keepdims=True) * 0.05 + np.array([0.8, -0.4, 0.3])
+    cam = np.array([2.0, 0.0, 1.5])
+    normals, curv, count = ops.estimate_normals_radius(pts, 0.02, viewpoint=cam, chunk=512)
+    nbrs = cKDTree(pts).query_ball_point(pts, 0.02)
+    ref = np.zeros_like(pts)
+    for i, nb in enumerate(nbrs):
+        ref[i] = np.linalg.eigh(np.cov(pts[nb].T, bias=True))[1][:, 0]
+    ref *= np.where(np.sum(ref * (cam - pts), 1) < 0, -1.0, 1.0)[:, None]
+    cos = np.sum(np.asarray(normals) * ref, axis=1)
+    assert cos.min() > np.cos(np.radians(0.5))  # same direction and sign
+    np.testing.assert_array_equal(np.asarray(count), [len(nb) for nb in nbrs])
+    radial = (pts - pts.mean(0)) / np.linalg.norm(pts - pts.mean(0), axis=1, keepdims=True)
+    assert (np.abs(np.sum(np.asarray(normals) * radial, 1)) > 0.99).all()  # a sphere's normal
+    assert (np.asarray(curv) >= 0).all() and (np.asarray(curv) <= 1 / 3 + 1e-6).all()
+    with pytest.raises(InputError, match="radius"):
+        ops.estimate_normals_radius(pts, -0.01)
+    with pytest.raises(InputError, match="viewpoint"):
+        ops.estimate_normals_radius(pts, 0.02, viewpoint=[1.0, 2.0])
+
+
 def test_normals_and_axis_on_cylinder():
     rng = np.random.default_rng(8)
     radius = 0.03

@@ -50,7 +50,7 @@ from jaxgrasp.grasp.candidates_filters import (
 )
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, HandGeometry, make_pose
 from jaxgrasp.ops.knn import is_concrete
-from jaxgrasp.ops.normals import estimate_normals
+from jaxgrasp.ops.normals import estimate_normals, estimate_normals_radius
 
 FILTERS = ("sample", "collision", "enclosure", "aperture", "antipodal")
 _CODE = {name: i + 1 for i, name in enumerate(FILTERS)}  # 0 = valid
@@ -77,6 +77,8 @@ class CandidateConfig:
     filter_antipodal: bool = True  # GPD's detector does not filter (labels only)
     sampling: str = "random"  # GPD: Cloud::subsampleUniformly (pcl::RandomSample); or "fps"
     normals_k: int = 16  # neighbours for estimate_normals when no normals are given
+    # or PCA over this radius (m) instead (GPD's normals_radius is 0.03: its normals)
+    normals_radius: float | None = None
     max_neighbors: int | None = None  # hand-search points per sample; None = all N (exact)
     sample_batch: int | None = 64  # samples per lax.map step (bounds memory); None = all at once
 
@@ -92,6 +94,8 @@ class CandidateConfig:
             raise InputError("CandidateConfig.num_finger_placements must be >= 2")
         if self.max_neighbors is not None and self.max_neighbors < 1:
             raise InputError("CandidateConfig.max_neighbors must be >= 1 or None")
+        if self.normals_radius is not None and not self.normals_radius > 0:
+            raise InputError("CandidateConfig.normals_radius must be > 0 (m) or None")
 
     @property
     def angles(self) -> np.ndarray:
@@ -315,9 +319,13 @@ def estimate_cloud_normals(
     mask: Bool[ArrayLike, " N"] | None = None,
     viewpoint: Float[ArrayLike, " 3"] | None = None,
     k: int = CandidateConfig.normals_k,
+    radius: float | None = None,
 ) -> Float[Array, "N 3"]:
-    """Unit normals for the candidate search (`ops.estimate_normals`, k neighbours), facing
-    `viewpoint` (the camera) when given, else away from the cloud's centroid."""
+    """Unit normals for the candidate search (`ops.estimate_normals`, k neighbours; or with
+    `radius` (m) `ops.estimate_normals_radius`, GPD's estimate at 0.03), facing `viewpoint`
+    (the camera) when given, else away from the cloud's centroid."""
+    if radius is not None:
+        return estimate_normals_radius(points, radius, mask=mask, viewpoint=viewpoint)[0]
     return estimate_normals(points, k=k, mask=mask, viewpoint=viewpoint)[0]
 
 
@@ -346,7 +354,8 @@ def grasp_candidates(
     if m.sum() < MIN_POINTS:
         raise InputError(f"points: {int(m.sum())} valid point(s), at least {MIN_POINTS} needed")
     if normals is None:
-        normals = estimate_cloud_normals(pts, m, viewpoint, k=min(config.normals_k, len(pts)))
+        normals = estimate_cloud_normals(pts, m, viewpoint, k=min(config.normals_k, len(pts)),
+                                         radius=config.normals_radius)  # fmt: skip
     elif np.shape(normals) != pts.shape:
         raise InputError(f"normals: expected shape {pts.shape}, got {np.shape(normals)}")
     if key is None:

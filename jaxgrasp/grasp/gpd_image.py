@@ -420,6 +420,28 @@ def grasp_images(
     return jax.lax.map(one, hands, batch_size=batch_size)
 
 
+def _round_up(n: int, step: int = 256) -> int:
+    return step * max(1, -(-int(n) // step))
+
+
+def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
+                geom: ImageGeometry = ImageGeometry(), batch_size: int | None = 32,
+                order: str | None = None) -> UInt8[Array, "g size size 15"]:  # fmt: skip
+    """`grasp_images`, each image built from the points inside its hand's volume only.
+
+    `volume_counts` gives the most points (and shadow points) any hand's volume holds; the
+    rows are compacted to that, rounded up to a multiple of 256 (few distinct compiled
+    sizes). Same images as `grasp_images` over every point; one host sync for the counts.
+    """
+    hands = (rots, samples, bottoms, centers)
+    n_pts, n_sh = (int(np.max(c)) for c in volume_counts(points, mask, shadow, shadow_mask, *hands))
+    return grasp_images(
+        points, normals, mask, shadow, shadow_mask, *hands, geom=geom, batch_size=batch_size,
+        max_points=min(_round_up(n_pts), np.shape(points)[0]),
+        max_shadow=min(_round_up(n_sh), np.shape(shadow)[0]), order=order,
+    )  # fmt: skip
+
+
 def gpd_shadow(
     points: Float[ArrayLike, "p 3"],
     cameras: Float[ArrayLike, "c 3"],

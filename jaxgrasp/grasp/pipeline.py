@@ -204,11 +204,6 @@ def _bucket(n: int) -> int:
     return max(_MIN_BUCKET, 1 << max(n - 1, 0).bit_length())
 
 
-def _round_up(n: int, step: int = 256) -> int:
-    """n rounded up to a multiple of `step` (at least `step`): few distinct compiled sizes."""
-    return step * max(1, -(-n // step))
-
-
 def _padded(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """idx padded (repeating its first entry) to its bucket, and which slots are real."""
     size = _bucket(len(idx))
@@ -232,20 +227,14 @@ def _gpd_shadow_points(points, camera, key) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _score_gpd(model, points, normals, cands, idx, camera, key):
-    from jaxgrasp.grasp.gpd_image import grasp_images, volume_counts
+    from jaxgrasp.grasp.gpd_image import hand_images
     from jaxgrasp.grasp.gpd_net import gpd_score
 
     shadow, shadow_mask = _gpd_shadow_points(points, camera, key)
     mask = np.ones(points.shape[0], bool)
     hands = (cands.rotations[idx], cands.samples[idx], cands.bottoms[idx], cands.centers[idx])
-    # Each image is built from the points inside its hand's volume only (a few hundred of
-    # the cloud's thousands): the same image, the sorts over far fewer rows.
-    n_pts, n_sh = (int(np.max(c)) for c in volume_counts(points, mask, shadow, shadow_mask, *hands))
-    images = grasp_images(
-        points, normals, mask, shadow, shadow_mask, *hands, batch_size=_GPD_IMAGE_BATCH,
-        max_points=min(_round_up(n_pts), points.shape[0]),
-        max_shadow=min(_round_up(n_sh), shadow.shape[0]),
-    )  # fmt: skip
+    images = hand_images(points, normals, mask, shadow, shadow_mask, *hands,
+                         batch_size=_GPD_IMAGE_BATCH)  # fmt: skip
     return gpd_score(model, images)
 
 
@@ -415,7 +404,8 @@ def detect_grasps(
     cfg = DETECTION_CONFIG if candidate_config is None else candidate_config
     key = jax.random.key(seed) if key is None else key
     k_cand, k_score = jax.random.split(key)
-    normals = estimate_cloud_normals(pts, None, cam, k=min(cfg.normals_k, len(pts)))
+    normals = estimate_cloud_normals(pts, None, cam, k=min(cfg.normals_k, len(pts)),
+                                     radius=cfg.normals_radius)  # fmt: skip
     plane = check_support_plane(support_plane)
     cands = grasp_candidates(pts, normals, viewpoint=cam, key=k_cand, config=cfg, geom=geom)
     filters = {name: int(v) for name, v in cands.removed.items()}

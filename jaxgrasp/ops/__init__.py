@@ -7,7 +7,7 @@ is jit- and vmap-able; batch with `jax.vmap`.
 from jaxgrasp.ops.chamfer import chamfer_l1, chamfer_l2, fscore, nearest_sq_dists, safe_sqrt
 from jaxgrasp.ops.fps import farthest_point_sample, fps_points
 from jaxgrasp.ops.knn import knn, pairwise_sq_dists
-from jaxgrasp.ops.normals import estimate_normals
+from jaxgrasp.ops.normals import estimate_normals, estimate_normals_radius
 from jaxgrasp.ops.transforms import (
     apply_transform,
     invert_transform,
@@ -26,6 +26,7 @@ __all__ = [
     "chamfer_l1",
     "chamfer_l2",
     "estimate_normals",
+    "estimate_normals_radius",
     "farthest_point_sample",
     "fps_points",
     "fscore",

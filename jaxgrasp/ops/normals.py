@@ -1,4 +1,5 @@
-"""Surface normals, curvature axes and curvature by local PCA over k nearest neighbours.
+"""Surface normals, curvature axes and curvature by local PCA over k nearest neighbours (or
+over a radius, `estimate_normals_radius`).
 
 Per point: the covariance of its k neighbours (itself included) gives the normal (the
 eigenvector of the smallest eigenvalue) and the surface variation lambda_min / sum(lambda)
@@ -109,3 +110,88 @@ def estimate_normals(
     else:
         viewpoint = jnp.zeros((3,), dtype=jnp.float32)
     return _estimate(jnp.asarray(points, dtype=jnp.float32), mask, viewpoint, k, has_viewpoint)
+
+
+@partial(jax.jit, static_argnames=("has_viewpoint", "chunk"))
+def _estimate_radius(points, mask, viewpoint, radius, has_viewpoint: bool, chunk: int):
+    n = points.shape[0]
+    hi = jax.lax.Precision.HIGHEST
+    # Centred on the valid points' mean so the raw second moments stay well conditioned.
+    p = points - masked_mean_point(points, mask)[None, :]
+    pad = (-n) % chunk
+    rows = jnp.pad(p, ((0, pad), (0, 0))).reshape(-1, chunk, 3)
+    r2 = jnp.asarray(radius, points.dtype) ** 2
+    sq = jnp.sum(p * p, axis=-1)
+    # Per point: [1, x, y, z, xx, xy, xz, yy, yz, zz]; one matrix product gives every moment.
+    iu = jnp.triu_indices(3)
+    feats = jnp.concatenate(
+        [jnp.ones((n, 1), p.dtype), p, (p[:, :, None] * p[:, None, :])[:, iu[0], iu[1]]], -1
+    )
+
+    def one(block):
+        d2 = (
+            jnp.sum(block * block, -1)[:, None]
+            + sq[None, :]
+            - 2.0 * jnp.dot(block, p.T, precision=hi)
+        )
+        w = ((d2 <= r2) & mask[None, :]).astype(p.dtype)
+        mom = jnp.dot(w, feats, precision=hi)  # (chunk, 10)
+        cnt = jnp.maximum(mom[:, 0], 1.0)
+        mean = mom[:, 1:4] / cnt[:, None]
+        m2 = (
+            jnp.zeros((block.shape[0], 3, 3), p.dtype)
+            .at[:, iu[0], iu[1]]
+            .set(mom[:, 4:] / cnt[:, None])
+        )
+        m2 = m2 + jnp.triu(m2, 1).transpose(0, 2, 1)
+        return m2 - mean[:, :, None] * mean[:, None, :], mom[:, 0]
+
+    cov, count = jax.lax.map(one, rows)
+    cov, count = cov.reshape(-1, 3, 3)[:n], count.reshape(-1)[:n]
+    evals, evecs = jnp.linalg.eigh(cov)
+    normals = _orient(evecs[:, :, 0], points, mask, viewpoint, has_viewpoint)
+    evals = jnp.maximum(evals, 0.0)
+    total = jnp.sum(evals, axis=-1)
+    curvature = jnp.where(total > 0, evals[:, 0] / jnp.where(total > 0, total, 1.0), 0.0)
+    return (
+        jnp.where(mask[:, None], normals, 0.0),
+        jnp.where(mask, curvature, 0.0),
+        jnp.where(mask, count, 0.0).astype(jnp.int32),
+    )
+
+
+def estimate_normals_radius(
+    points: Float[ArrayLike, "N 3"],
+    radius: float,
+    mask: Bool[ArrayLike, " N"] | None = None,
+    viewpoint: Float[ArrayLike, " 3"] | None = None,
+    chunk: int = 256,
+) -> tuple[Float[Array, "N 3"], Float[Array, " N"], Array]:
+    """Normals by PCA over every point within `radius` (meters), as PCL's NormalEstimation
+    with a radius search (GPD's normals, normals_radius 3 cm).
+
+    Brute force over all pairs, `chunk` rows at a time (memory ~ 12 * chunk * N bytes), one
+    jitted call: O(N^2) work, cheap on an accelerator and well under a second on a CPU for
+    10 000 points. Returns unit normals (N, 3) facing `viewpoint` (else away from the valid
+    points' centroid), the surface variation (N,) and the neighbour count (N,) (itself
+    included); a point with fewer than 3 neighbours gets an arbitrary unit normal.
+    """
+    check_points(points, "points")
+    size = jnp.shape(points)[0]
+    if not (isinstance(radius, int | float) and radius > 0):
+        raise InputError(f"estimate_normals_radius: radius must be a positive number of meters, "
+                         f"got {radius!r}")  # fmt: skip
+    if not (isinstance(chunk, int) and chunk >= 1):
+        raise InputError(
+            f"estimate_normals_radius: chunk must be a positive integer, got {chunk!r}"
+        )
+    mask = resolve_mask(mask, size, "mask")
+    has_viewpoint = viewpoint is not None
+    if has_viewpoint:
+        if tuple(jnp.shape(viewpoint)) != (3,):
+            raise InputError(f"viewpoint: expected shape (3,), got {tuple(jnp.shape(viewpoint))}")
+        viewpoint = jnp.asarray(viewpoint, dtype=jnp.float32)
+    else:
+        viewpoint = jnp.zeros((3,), dtype=jnp.float32)
+    pts = jnp.asarray(points, dtype=jnp.float32)
+    return _estimate_radius(pts, mask, viewpoint, float(radius), has_viewpoint, min(chunk, size))
