@@ -130,7 +130,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     result = run_trials(args.object, args.trials, seed=args.seed, scorer=args.scorer,
                         impl=args.impl, checkpoint=args.checkpoint,
                         completion=not args.no_completion,
-                        scorer_weights=args.scorer_weights)  # fmt: skip
+                        scorer_weights=args.scorer_weights,
+                        planner_skip=not args.no_planner_skip)  # fmt: skip
     print(f"jaxgrasp: {result.completion}", file=sys.stderr)
     doc = to_json(result)
     if args.out is not None:
@@ -202,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
     sim.add_argument("--no-completion", action="store_true", help="grasp the partial cloud")
+    sim.add_argument("--no-planner-skip", action="store_true",
+                     help="execute the top 5 as ranked, even those the arm cannot reach "
+                     "(default: skip those, as a motion planner would)")  # fmt: skip
     sim.add_argument("--json", action="store_true", help="print JSON instead of the table")
     sim.add_argument("--out", default=None, help="also write the JSON to this file")
     sim.set_defaults(func=_cmd_sim)

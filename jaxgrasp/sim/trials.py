@@ -210,14 +210,33 @@ def trial_rng(seed: int, trial: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(trial)])
 
 
+def _planner_pick(ok: np.ndarray, valid: np.ndarray, g: int) -> np.ndarray:
+    """(B, g) indices into the ranked candidates: the first g feasible ones, then (when too
+    few are) the best remaining valid ones, so every executed slot keeps its real cause."""
+    out = np.zeros((len(ok), g), np.int64)
+    for b in range(len(ok)):
+        order = [i for i in range(ok.shape[1]) if ok[b, i] and valid[b, i]]
+        order += [i for i in range(ok.shape[1]) if valid[b, i] and not ok[b, i]]
+        order += [i for i in range(ok.shape[1]) if not valid[b, i]]
+        out[b] = order[:g]
+    return out
+
+
+# Ranked candidates the planner skip looks through per trial (the pipeline's default top K).
+PLANNER_CANDIDATES = 15
+
+
 def run_trials(name: str, trials: int, seed: int = 0, scorer: str = "antipodal",
                impl: str = "c", checkpoint=None, completion=True, config=None,
-               scorer_weights=None) -> TrialsResult:  # fmt: skip
+               scorer_weights=None, planner_skip: bool = True) -> TrialsResult:  # fmt: skip
     """Run `trials` trials of object `name`: reset, view, the pipeline's top grasps, execute.
 
     checkpoint: a completion checkpoint folder (None: the shipped one if any); completion=False
-    grasps the partial cloud even when a checkpoint exists. The same arguments give the same
-    result (every draw comes from `trial_rng(seed, trial)`).
+    grasps the partial cloud even when a checkpoint exists. planner_skip: as a real system
+    asking its motion planner for each ranked grasp, execute the first grasps_per_trial of
+    the pipeline's top 15 that `feasible_grasps` accepts (too few: the best others follow,
+    and fail with their cause); False executes the top grasps as ranked. The same arguments
+    give the same result (every draw comes from `trial_rng(seed, trial)`).
     """
     from jaxgrasp.sim.perception import grasps_of_view, load_completion, partial_view
     from jaxgrasp.sim.scene import scene_for
@@ -241,19 +260,29 @@ def run_trials(name: str, trials: int, seed: int = 0, scorer: str = "antipodal",
     t = time.perf_counter()
     poses = object_pose(obj7)
     views = []
+    num = max(G, PLANNER_CANDIDATES) if planner_skip else G
     for i, rng in enumerate(rngs):
         cloud, T_cam = partial_view(scene, poses[i], rng)
-        views.append(grasps_of_view(cloud, T_cam, G, scorer, model, seed=int(rng.integers(2**31)),
+        views.append(grasps_of_view(cloud, T_cam, num, scorer, model,
+                                    seed=int(rng.integers(2**31)),
                                     scorer_weights=scorer_weights))  # fmt: skip
     timer["perception"] = time.perf_counter() - t
     valid = np.stack([v.valid for v in views])
     grasps = np.stack([v.poses for v in views])
+    widths, scores = np.stack([v.widths for v in views]), np.stack([v.scores for v in views])
+    pick = np.tile(np.arange(G), (trials, 1))
+    if planner_skip:
+        t = time.perf_counter()
+        ok, _ = feasible_grasps(scene, np.repeat(obj7, num, axis=0), grasps.reshape(-1, 4, 4))
+        pick = _planner_pick(ok.reshape(trials, num), valid, G)
+        timer["planner"] = time.perf_counter() - t
+    take = lambda a: np.take_along_axis(a, pick.reshape(pick.shape + (1,) * (a.ndim - 2)), 1)
+    valid, grasps, widths, scores = take(valid), take(grasps), take(widths), take(scores)
     ex = execute_grasps(scene, obj7, grasps, valid, impl, settle_invalid=settle_bad)
     timer.update(ex.seconds)
     return TrialsResult(
         name=name, seed=int(seed), impl=impl, scorer=scorer, object_pose=poses,
-        grasp_poses=grasps, widths=np.stack([v.widths for v in views]),
-        scores=np.stack([v.scores for v in views]), valid=valid,
+        grasp_poses=grasps, widths=widths, scores=scores, valid=valid,
         n_points=np.array([len(v.cloud) for v in views]), settle_invalid=settle_bad,
         messages=[v.message for v in views], completion=completion_msg, outcomes=ex.outcomes,
         plan=ex.plan, seconds=timer,
