@@ -243,7 +243,7 @@ def bootstrap_mean(per_object: list[np.ndarray], draws: int = 2000, seed: int = 
 def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dict:
     from jaxgrasp.sim.trials import execute_grasps, feasible_grasps
 
-    tag = f"trials={args.trials} seed={args.seed} scorers={','.join(args.scorers)}"
+    tag = f"v2 trials={args.trials} seed={args.seed} scorers={','.join(args.scorers)}"
     pfile, ofile = out_dir / f"perception_{name}.npz", out_dir / f"outcomes_{name}.json"
     times = {}
     t = time.perf_counter()

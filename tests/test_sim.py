@@ -188,6 +188,21 @@ def test_hulls_over_mjx_limits_are_refused(box):
     assert build_scene(obj).model.ngeom > len(pieces)
 
 
+def test_reduce_hull_keeps_a_piece_inside_within_the_limit():
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.03)  # 642 vertices
+    piece = objects.reduce_hull(ball.vertices)
+    assert 4 <= len(piece) <= objects.MAX_HULL_VERTICES
+    assert np.linalg.norm(piece, axis=1).max() <= 0.03 + 1e-9  # inside the original hull
+    # the extremes are kept: the piece spans the ball in every direction
+    np.testing.assert_allclose(np.ptp(piece, axis=0), 0.06, rtol=0.15)
+    assert trimesh.convex.convex_hull(piece).volume > 0.5 * ball.volume
+
+
+def test_published_ycb_masses(ycb_root, menagerie_root):
+    assert objects.sim_object("003_cracker_box").mass == pytest.approx(0.411)
+    assert objects.YCB_MASS_KG["025_mug"] == 0.118
+
+
 def test_missing_menagerie_is_a_clear_error(box, tmp_path, monkeypatch):
     monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
     with pytest.raises(InputError, match="MENAGERIE_ROOT"):

@@ -42,7 +42,8 @@ class PhysicsConfig:
       a wooden table (engineering tables: 0.3-0.6). MuJoCo takes the element-wise max of the
       two geoms, so the table's is the same.
     object_condim: 3 (sliding friction only) against the table and the arm.
-    density: 800 kg/m^3, a household object's mass over its mesh volume: YCB's published
+    density: 800 kg/m^3, a household object's mass over its mesh volume (YCB objects with a
+      published mass get that instead: objects.YCB_MASS_KG). YCB's published
       masses (Calli et al. 2015) over the volumes of the meshes in JAXGRASP_YCB_ROOT give
       190 (chips can, cracker box) to 1540 kg/m^3 (power drill), median 830 over 12 objects
       (apple, baseball, bleach, chips can, cracker box, drill, gelatin box, meat can, mug,

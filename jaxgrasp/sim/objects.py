@@ -92,6 +92,21 @@ def _cut(hull: trimesh.Trimesh, normal: np.ndarray, offset: float) -> list[np.nd
     return [np.vstack([v[s > 0], section]), np.vstack([v[s <= 0], section])]
 
 
+def reduce_hull(vertices, max_vertices: int = MAX_HULL_VERTICES) -> np.ndarray:
+    """Hull vertices (V, 3), V <= max_vertices, of a subset of `vertices` chosen by farthest
+    point sampling from the vertex farthest from their centroid: a convex piece inside the
+    hull of `vertices` that keeps its extremes (the fallback of `split_hull`)."""
+    v = np.asarray(_hull(vertices).vertices, dtype=np.float64)
+    if len(v) <= max_vertices:
+        return v
+    chosen = [int(np.argmax(np.linalg.norm(v - v.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(v - v[chosen[0]], axis=1)
+    while len(chosen) < max_vertices:
+        chosen.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(v - v[chosen[-1]], axis=1))
+    return np.asarray(_hull(v[chosen]).vertices, dtype=np.float64)
+
+
 def split_hull(vertices, max_vertices: int = MAX_HULL_VERTICES, _depth: int = 0) -> list:
     """Convex pieces (list of (V_i, 3) hull vertices, V_i <= max_vertices) whose union is the
     convex hull of `vertices`: recursive cuts through the centroid, each along the principal
@@ -100,10 +115,10 @@ def split_hull(vertices, max_vertices: int = MAX_HULL_VERTICES, _depth: int = 0)
     if len(hull.vertices) <= max_vertices:
         return [np.asarray(hull.vertices, dtype=np.float64)]
     if _depth >= _MAX_SPLIT_DEPTH:
-        raise InputError(
-            f"a convex part with {len(hull.vertices)} vertices could not be cut into pieces of "
-            f"<= {max_vertices} vertices; simplify the collision mesh"
-        )
+        # Cuts add section vertices; a sliver that keeps more than max_vertices after
+        # _MAX_SPLIT_DEPTH cuts is simplified instead: the hull of max_vertices of its
+        # vertices (farthest-point chosen), which lies inside it.
+        return [reduce_hull(hull.vertices, max_vertices)]
     v = hull.vertices
     centre = v.mean(axis=0)
     _, _, axes = np.linalg.svd(v - centre, full_matrices=False)
@@ -154,6 +169,18 @@ def check_hulls(hulls, name: str = "object") -> tuple[np.ndarray, ...]:
             raise InputError(f"{name}: hull {i} is flat (volume {hull.volume:.2e} m^3)")
         out.append(np.asarray(hull.vertices, dtype=np.float64))
     return tuple(out)
+
+
+# Published masses of YCB objects (Calli et al. 2015, "The YCB object and model set"), kg.
+# A YCB object listed here gets this mass (its mesh's density scaled to it: same centre of
+# mass, inertia scaled alike); others get PhysicsConfig.density over the mesh volume.
+YCB_MASS_KG = {
+    "001_chips_can": 0.205, "002_master_chef_can": 0.414, "003_cracker_box": 0.411,
+    "004_sugar_box": 0.514, "005_tomato_soup_can": 0.349, "006_mustard_bottle": 0.603,
+    "009_gelatin_box": 0.097, "010_potted_meat_can": 0.370, "013_apple": 0.068,
+    "019_pitcher_base": 0.178, "021_bleach_cleanser": 1.131, "025_mug": 0.118,
+    "035_power_drill": 0.895, "052_extra_large_clamp": 0.202, "055_baseball": 0.148,
+}  # fmt: skip
 
 
 def _mass_properties(mesh: trimesh.Trimesh, hulls, density: float, min_mass: float):
@@ -235,10 +262,13 @@ def sim_object_from_hulls(
     source: str = "custom",
 ) -> SimObject:
     """A SimObject of given hulls (checked by `check_hulls`, never changed) and mesh; mass
-    from physics.density."""
+    from physics.density, or YCB_MASS_KG for a listed YCB object."""
     hulls = check_hulls(hulls, name)
     check_cloud(mesh.vertices, name=f"{name}: mesh vertices", min_points=3)
     mass, com, inertia = _mass_properties(mesh, hulls, physics.density, physics.min_mass)
+    known = YCB_MASS_KG.get(name) if source == "ycb" else None
+    if known is not None:
+        mass, inertia = known, inertia * (known / mass)
     return SimObject(name, mesh, hulls, mass, com, inertia, source)
 
 
