@@ -103,6 +103,7 @@ DEFAULT_WEIGHTS = {
     "pointnet": _CHECKPOINTS / "grasp_pointnet" / "weights.npz",  # pointnet.save_weights
 }
 _MIN_BUCKET = 16  # smallest padded count of scored candidates / shadow points
+_BUCKET_STEP = 1024  # above this, padded counts are multiples of it
 _GPD_IMAGE_BATCH = 32  # grasp images per lax.map step: ~40 B x points x batch of memory
 
 
@@ -199,14 +200,17 @@ def _load_pointnet(path: Path):
     return load_weights(path)
 
 
-def _bucket(n: int) -> int:
-    """The padded size for n items: the next power of two, at least _MIN_BUCKET."""
+def bucket(n: int) -> int:
+    """The padded size for n items: the next power of two, at least _MIN_BUCKET, and above
+    _BUCKET_STEP the next multiple of it (few compiled sizes, at most a 1.5x excess)."""
+    if n > _BUCKET_STEP:
+        return _BUCKET_STEP * -(-n // _BUCKET_STEP)
     return max(_MIN_BUCKET, 1 << max(n - 1, 0).bit_length())
 
 
 def _padded(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """idx padded (repeating its first entry) to its bucket, and which slots are real."""
-    size = _bucket(len(idx))
+    size = bucket(len(idx))
     out = np.full(size, idx[0], np.int32)
     out[: len(idx)] = idx
     return out, np.arange(size) < len(idx)
@@ -220,7 +224,7 @@ def _gpd_shadow_points(points, camera, key) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((_MIN_BUCKET, 3), np.float32), np.zeros(_MIN_BUCKET, bool)
     seed = int(jax.random.randint(key, (), 0, np.iinfo(np.int32).max))
     shadow = gpd_shadow(points, np.asarray(camera)[None], seed=seed).astype(np.float32)
-    size = _bucket(len(shadow))
+    size = bucket(len(shadow))
     out = np.zeros((size, 3), np.float32)
     out[: len(shadow)] = shadow
     return out, np.arange(size) < len(shadow)
