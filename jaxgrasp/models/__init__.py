@@ -14,6 +14,7 @@ from jaxgrasp.models.config import PRESETS, CompletionConfig, get_config
 from jaxgrasp.models.inference import (
     CompletionResult,
     complete,
+    complete_batch,
     denormalize,
     fit_normalization,
     normalize,
@@ -39,6 +40,7 @@ __all__ = [
     "EncoderState",
     "apply",
     "complete",
+    "complete_batch",
     "count_params",
     "decode_apply",
     "default_checkpoint_dir",

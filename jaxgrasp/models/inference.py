@@ -230,3 +230,62 @@ def complete(
     padded, mask = prepare_partial(partial, cfg.num_input, seed=_key_seed(key))
     return _complete(graphdef, params, padded, mask, key, int(num_samples), bool(dropout),
                      bool(return_samples), std_kind)  # fmt: skip
+
+
+@_partial(jax.jit, static_argnames=("graphdef", "num_samples", "dropout", "std_kind"))
+def _complete_many(graphdef, params, padded, mask, keys, num_samples, dropout, std_kind):
+    one = lambda x, m, k: _complete(graphdef, params, x, m, k, num_samples, dropout, False,
+                                    std_kind)  # fmt: skip
+    return jax.vmap(one)(padded, mask, keys)
+
+
+def complete_batch(
+    model_or_params: CompletionNet | tuple[nnx.GraphDef, nnx.State],
+    partials,
+    keys,
+    num_samples: int = DEFAULT_NUM_SAMPLES,
+    dropout: bool = True,
+    std_kind: str = "point",
+    mesh=None,
+) -> CompletionResult:
+    """`complete` of B partial clouds in one jitted call, each with its own key; with a
+    `jaxgrasp.parallel.data_mesh` the clouds are split over its devices (padded to a
+    multiple of them). Each cloud gets what `complete(model, cloud, key, ...)` gives it
+    (up to float rounding). Returns a CompletionResult whose arrays have a leading (B,) axis
+    (no samples).
+    """
+    if isinstance(model_or_params, CompletionNet):
+        graphdef, params = nnx.split(model_or_params)
+        cfg = model_or_params.cfg
+    else:
+        graphdef, params = model_or_params
+        cfg = nnx.merge(graphdef, params).cfg
+    if std_kind not in STD_KINDS:
+        raise InputError(f"std_kind must be one of {STD_KINDS}, got {std_kind!r}")
+    if not isinstance(num_samples, int | np.integer) or num_samples < 1:
+        raise InputError(f"num_samples must be a positive integer, got {num_samples!r}")
+    keys = [_as_key(k) for k in keys]
+    if len(keys) != len(partials) or not partials:
+        raise InputError(f"complete_batch: {len(partials)} clouds but {len(keys)} keys")
+    prepared = [
+        prepare_partial(p, cfg.num_input, seed=_key_seed(k))
+        for p, k in zip(partials, keys, strict=True)
+    ]
+    size = max(len(x) for x, _ in prepared)
+    padded = np.zeros((len(prepared), size, 3), np.float32)
+    mask = np.zeros((len(prepared), size), bool)
+    for i, (x, m) in enumerate(prepared):
+        padded[i, : len(x)], mask[i, : len(m)] = x, m
+    key_arr = jnp.stack(keys)
+    n = len(prepared)
+    if mesh is not None:
+        from jaxgrasp import parallel
+
+        padded, _ = parallel.pad_to_devices(padded, mesh)
+        mask, _ = parallel.pad_to_devices(mask, mesh)
+        key_arr = jnp.concatenate([key_arr, jnp.repeat(key_arr[-1:], len(padded) - n, axis=0)])
+        padded, mask, key_arr = parallel.shard((padded, mask, key_arr), mesh)
+        params = parallel.replicate(params, mesh)
+    out = _complete_many(graphdef, params, padded, mask, key_arr, int(num_samples), bool(dropout),
+                         std_kind)  # fmt: skip
+    return jax.tree.map(lambda a: a[:n], out)

@@ -68,6 +68,9 @@ class TrainConfig:
     log_every: int = 50
     init_from: str | None = None  # exported weights (save_checkpoint folder) to start from
     start_step: int = 0  # with init_from: the step those weights had (keeps the lr schedule)
+    # data parallel over this many devices (None: all, of every process; see jaxgrasp.parallel):
+    # the batch is split over them, the parameters replicated; same numbers as one device
+    num_devices: int | None = 1
 
     def model_config(self) -> CompletionConfig:
         over = {"dtype": self.dtype}
@@ -250,6 +253,13 @@ def fit(
     elif cfg.init_from is not None:  # warm start: weights only, fresh optimiser moments
         params = _init_params(cfg, mcfg, params)
         step = cfg.start_step
+    mesh = None
+    if cfg.num_devices != 1:
+        from jaxgrasp import parallel
+
+        mesh = parallel.data_mesh(cfg.num_devices)
+        parallel.check_divisible(cfg.batch_size, mesh, "batch_size")
+        params, opt_state = parallel.replicate((params, opt_state), mesh)
     _write_run_config(out, cfg, mcfg, n_train, spe, total)
     writer = SummaryWriter(str(out / "tb"))
     bar = tqdm(total=total, initial=step, disable=not progress, unit="step")
@@ -258,9 +268,11 @@ def fit(
     step0, t_loop = step, time.perf_counter()
     while step < total:
         idx = _batch_indices(cfg, step, n_train, spe)
+        batch = (partial_m[idx], complete_m[idx])
+        if mesh is not None:
+            batch = parallel.shard(batch, mesh)
         params, opt_state, loss_arr = train_step(
-            graphdef, params, opt_state, partial_m[idx], complete_m[idx],
-            _step_key(cfg, step), tx, cfg, mcfg.num_input,
+            graphdef, params, opt_state, *batch, _step_key(cfg, step), tx, cfg, mcfg.num_input,
         )  # fmt: skip
         step += 1
         bar.update(1)
