@@ -25,7 +25,8 @@ several methods are simulated once.
 Precision@1: the share of trials whose first grasp succeeds; Precision@5: successes over
 5 x trials. 95% intervals: Wilson per object; for the mean over objects a bootstrap that
 resamples trials within each object (2000 draws). Outputs in --out: perception_<obj>.npz and
-outcomes_<obj>.json (a rerun with the same arguments reuses them: resumable), table1.md (the
+outcomes_<obj>.json (a rerun with the same arguments reuses them: resumable; each object
+runs in a child process unless --same-process), table1.md (the
 paper's layout, beside its real-robot numbers), table1.csv, sweep.csv, table1.png, run.json
 (arguments, seeds, versions, times).
 """
@@ -37,6 +38,7 @@ import csv
 import datetime
 import json
 import os
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -93,6 +95,7 @@ def perceive_trial(cloud, T_cam, model, scorers, seed: int, weights: dict) -> di
     """Every source x scorer's 15 candidates for one view: {f"{scorer}/{source}/{field}"}."""
     import jax
 
+    from jaxgrasp.errors import InputError
     from jaxgrasp.grasp.pipeline import detect_grasps
     from jaxgrasp.grasp.rescore import crop_masks
     from jaxgrasp.models import complete
@@ -119,7 +122,7 @@ def perceive_trial(cloud, T_cam, model, scorers, seed: int, weights: dict) -> di
                                     seed=seed, camera_position=cam, samples=samples,
                                     scorer_weights=weights.get(scorer),
                                     support_plane=TABLE_PLANE)  # fmt: skip
-            except Exception as e:  # a cloud the detector refuses: no grasp for this source
+            except InputError as e:  # a cloud the detector refuses: no grasp for this source
                 print(f"  {scorer}/{source}: {e}", file=sys.stderr)
                 continue
             c = _candidates(res, NUM_CANDIDATES, samples is not None)
@@ -243,7 +246,7 @@ def bootstrap_mean(per_object: list[np.ndarray], draws: int = 2000, seed: int = 
 def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dict:
     from jaxgrasp.sim.trials import execute_grasps, feasible_grasps
 
-    tag = f"v2 trials={args.trials} seed={args.seed} scorers={','.join(args.scorers)}"
+    tag = _tag(args)
     pfile, ofile = out_dir / f"perception_{name}.npz", out_dir / f"outcomes_{name}.json"
     times = {}
     t = time.perf_counter()
@@ -312,6 +315,29 @@ def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dic
     }  # fmt: skip
     _atomic_text(ofile, json.dumps(done, indent=1))
     return done
+
+
+def _without_objects(argv: list[str]) -> list[str]:
+    """argv less its --objects option and values."""
+    if "--objects" not in argv:
+        return list(argv)
+    i = j = argv.index("--objects")
+    j += 1
+    while j < len(argv) and not argv[j].startswith("--"):
+        j += 1
+    return argv[:i] + argv[j:]
+
+
+def _tag(args) -> str:
+    return f"v2 trials={args.trials} seed={args.seed} scorers={','.join(args.scorers)}"
+
+
+def _cached(args, name: str) -> bool:
+    f = args.out / f"outcomes_{name}.json"
+    if not f.is_file():
+        return False
+    done = json.loads(f.read_text())
+    return done.get("tag") == _tag(args) and done.get("impl") == args.impl
 
 
 def _atomic_npz(path: Path, **arrays) -> None:
@@ -468,7 +494,19 @@ def main() -> int:
                    choices=["gpd", "pointnet", "antipodal"])  # fmt: skip
     p.add_argument("--checkpoint", default=None, help="completion checkpoint (default: shipped)")
     p.add_argument("--out", type=Path, default=Path("runs/table1"))
+    p.add_argument("--same-process", action="store_true",
+                   help="run every object in this process (default: each in a child process: "
+                   "a long run's compiled shapes otherwise pile up in memory)")  # fmt: skip
     args = p.parse_args()
+    if len(args.objects) > 1 and not args.same_process:
+        # One child per object still to do (its results are cached in --out), then the
+        # summary from the cache here.
+        for name in args.objects:
+            if not _cached(args, name):
+                argv = _without_objects(sys.argv[1:])
+                child = subprocess.run([sys.executable, __file__, *argv, "--objects", name])
+                if child.returncode:
+                    return child.returncode
 
     from jaxgrasp.grasp.pipeline import load_scorer
     from jaxgrasp.sim.perception import load_completion

@@ -77,3 +77,9 @@ def test_summary_precisions_and_bootstrap():
     lo, hi = s["p5_ci"]
     assert 0.2 <= lo <= 0.25 <= hi <= 0.3
     assert s["causes"] == {"dropped": 4, "empty_close": 10}
+
+
+def test_child_argv_drops_the_object_list():
+    argv = ["--trials", "10", "--objects", "025_mug", "055_baseball", "--out", "x"]
+    assert table1._without_objects(argv) == ["--trials", "10", "--out", "x"]
+    assert table1._without_objects(["--seed", "1"]) == ["--seed", "1"]
