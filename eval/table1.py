@@ -465,7 +465,7 @@ def bar_chart(path: Path, summary: dict) -> None:
     import matplotlib.pyplot as plt
 
     main = [s for s in summary.values() if s["main"]]
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax = plt.subplots(figsize=(9, 4.0))
     x = np.arange(len(main))
     p5 = np.array([s["p5"] for s in main]) * 100
     err = np.array([[s["p5"] - s["p5_ci"][0], s["p5_ci"][1] - s["p5"]] for s in main]).T * 100
@@ -473,7 +473,8 @@ def bar_chart(path: Path, summary: dict) -> None:
            color="tab:blue")  # fmt: skip
     paper = [PAPER_RANK5.get(s["name"], np.nan) for s in main]
     ax.bar(x + 0.2, paper, 0.4, label="paper, real robot (rank-5)", color="tab:gray")
-    ax.set_xticks(x, [_label(s).replace(" + ", "\n+ ") for s in main], fontsize=7)
+    names = [_label(s).replace(" + ", "\n+ ").replace(" (", "\n(") for s in main]
+    ax.set_xticks(x, names, fontsize=6.5)
     ax.set_ylabel("grasp success (%)")
     ax.set_ylim(0, 100)
     ax.legend(fontsize=8)
