@@ -37,6 +37,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from cpu_load import cpu_busy, wait_for_quiet  # bench/cpu_load.py
 
 from jaxgrasp.data.procedural import make_builtin
 from jaxgrasp.data.views import complete_cloud
@@ -61,34 +62,6 @@ FAR_STD_M = (0.002, 0.006)  # the paper's std on the far side of objects (DESIGN
 
 def _block(x):
     return jax.block_until_ready(x)
-
-
-def cpu_busy(seconds: float = 1.0) -> float:
-    """Share of all CPUs busy over `seconds` (/proc/stat; 0 where it cannot be read)."""
-
-    def read():
-        with open("/proc/stat") as f:
-            v = [int(x) for x in f.readline().split()[1:]]
-        return v[3] + v[4], sum(v)  # idle + iowait, all
-
-    try:
-        idle0, all0 = read()
-        time.sleep(seconds)
-        idle1, all1 = read()
-    except (OSError, ValueError, IndexError):
-        return 0.0
-    return 1.0 - (idle1 - idle0) / max(all1 - all0, 1)
-
-
-def wait_for_quiet(max_busy: float, max_wait_s: float) -> float:
-    """Wait (at most max_wait_s) until other jobs keep at most max_busy of the CPUs busy;
-    returns the last share seen."""
-    deadline = time.monotonic() + max_wait_s
-    busy = cpu_busy()
-    while busy > max_busy and time.monotonic() < deadline:
-        time.sleep(5.0)
-        busy = cpu_busy()
-    return busy
 
 
 @dataclasses.dataclass

@@ -264,10 +264,8 @@ def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dic
 
         scene = scene_for(name)
     times["perception"] = time.perf_counter() - t
-    if ofile.is_file():
-        done = json.loads(ofile.read_text())
-        if done.get("tag") == tag and done.get("impl") == args.impl:
-            return done
+    if _cached(args, name):
+        return json.loads(ofile.read_text())
     B = args.trials
     t = time.perf_counter()
     feasible = {}

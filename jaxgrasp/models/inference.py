@@ -181,6 +181,22 @@ def _key_seed(key) -> int:
     return int(np.asarray(data, dtype=np.uint64).sum())
 
 
+def _resolve(model_or_params, num_samples, std_kind: str):
+    """(graphdef, params, cfg) of a CompletionNet or its split, after checking the call's
+    num_samples and std_kind."""
+    if isinstance(model_or_params, CompletionNet):
+        graphdef, params = nnx.split(model_or_params)
+        cfg = model_or_params.cfg
+    else:
+        graphdef, params = model_or_params
+        cfg = nnx.merge(graphdef, params).cfg
+    if std_kind not in STD_KINDS:
+        raise InputError(f"std_kind must be one of {STD_KINDS}, got {std_kind!r}")
+    if not isinstance(num_samples, int | np.integer) or num_samples < 1:
+        raise InputError(f"num_samples must be a positive integer, got {num_samples!r}")
+    return graphdef, params, cfg
+
+
 def complete(
     model_or_params: CompletionNet | tuple[nnx.GraphDef, nnx.State],
     partial,
@@ -216,16 +232,7 @@ def complete(
 
     Raises InputError for a bad cloud (see jaxgrasp.errors.check_cloud) or num_samples < 1.
     """
-    if isinstance(model_or_params, CompletionNet):
-        graphdef, params = nnx.split(model_or_params)
-        cfg = model_or_params.cfg
-    else:
-        graphdef, params = model_or_params
-        cfg = nnx.merge(graphdef, params).cfg
-    if std_kind not in STD_KINDS:
-        raise InputError(f"std_kind must be one of {STD_KINDS}, got {std_kind!r}")
-    if not isinstance(num_samples, int | np.integer) or num_samples < 1:
-        raise InputError(f"num_samples must be a positive integer, got {num_samples!r}")
+    graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
     key = _as_key(key)
     padded, mask = prepare_partial(partial, cfg.num_input, seed=_key_seed(key))
     return _complete(graphdef, params, padded, mask, key, int(num_samples), bool(dropout),
@@ -254,16 +261,7 @@ def complete_batch(
     (up to float rounding). Returns a CompletionResult whose arrays have a leading (B,) axis
     (no samples).
     """
-    if isinstance(model_or_params, CompletionNet):
-        graphdef, params = nnx.split(model_or_params)
-        cfg = model_or_params.cfg
-    else:
-        graphdef, params = model_or_params
-        cfg = nnx.merge(graphdef, params).cfg
-    if std_kind not in STD_KINDS:
-        raise InputError(f"std_kind must be one of {STD_KINDS}, got {std_kind!r}")
-    if not isinstance(num_samples, int | np.integer) or num_samples < 1:
-        raise InputError(f"num_samples must be a positive integer, got {num_samples!r}")
+    graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
     keys = [_as_key(k) for k in keys]
     if len(keys) != len(partials) or not partials:
         raise InputError(f"complete_batch: {len(partials)} clouds but {len(keys)} keys")

@@ -74,6 +74,15 @@ def _estimate(points, mask, viewpoint, k: int, has_viewpoint: bool):
     )
 
 
+def _viewpoint(viewpoint) -> tuple[Array, bool]:
+    """(viewpoint as float32 (3,), or zeros when None; whether one was given)."""
+    if viewpoint is None:
+        return jnp.zeros((3,), dtype=jnp.float32), False
+    if tuple(jnp.shape(viewpoint)) != (3,):
+        raise InputError(f"viewpoint: expected shape (3,), got {tuple(jnp.shape(viewpoint))}")
+    return jnp.asarray(viewpoint, dtype=jnp.float32), True
+
+
 def estimate_normals(
     points: Float[ArrayLike, "N 3"],
     k: int = DEFAULT_K,
@@ -102,13 +111,7 @@ def estimate_normals(
     if not 3 <= k <= size:
         raise InputError(f"estimate_normals: k must be between 3 and the {size} points, got {k}")
     mask = resolve_mask(mask, size, "mask")
-    has_viewpoint = viewpoint is not None
-    if has_viewpoint:
-        if tuple(jnp.shape(viewpoint)) != (3,):
-            raise InputError(f"viewpoint: expected shape (3,), got {tuple(jnp.shape(viewpoint))}")
-        viewpoint = jnp.asarray(viewpoint, dtype=jnp.float32)
-    else:
-        viewpoint = jnp.zeros((3,), dtype=jnp.float32)
+    viewpoint, has_viewpoint = _viewpoint(viewpoint)
     return _estimate(jnp.asarray(points, dtype=jnp.float32), mask, viewpoint, k, has_viewpoint)
 
 
@@ -186,12 +189,6 @@ def estimate_normals_radius(
             f"estimate_normals_radius: chunk must be a positive integer, got {chunk!r}"
         )
     mask = resolve_mask(mask, size, "mask")
-    has_viewpoint = viewpoint is not None
-    if has_viewpoint:
-        if tuple(jnp.shape(viewpoint)) != (3,):
-            raise InputError(f"viewpoint: expected shape (3,), got {tuple(jnp.shape(viewpoint))}")
-        viewpoint = jnp.asarray(viewpoint, dtype=jnp.float32)
-    else:
-        viewpoint = jnp.zeros((3,), dtype=jnp.float32)
+    viewpoint, has_viewpoint = _viewpoint(viewpoint)
     pts = jnp.asarray(points, dtype=jnp.float32)
     return _estimate_radius(pts, mask, viewpoint, float(radius), has_viewpoint, min(chunk, size))
