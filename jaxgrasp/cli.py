@@ -81,7 +81,7 @@ def _cmd_complete(args: argparse.Namespace) -> int:
     if args.num_samples < 1:
         raise InputError(f"--num-samples must be at least 1, got {args.num_samples}")
     written = complete_files(args.inputs, outputs, args.checkpoint, args.seed,
-                             args.num_samples, args.save_samples, args.std)  # fmt: skip
+                             args.num_samples, args.save_samples, args.std, args.up)  # fmt: skip
     for path in written:
         print(f"wrote {path}")
     return 0
@@ -99,8 +99,10 @@ def _cmd_grasp(args: argparse.Namespace) -> int:
     if args.candidate_samples < 1:
         raise InputError(f"--candidate-samples must be at least 1, got {args.candidate_samples}")
     model = load_scorer(args.scorer, args.scorer_weights)  # before any work: weights exist
+    if args.up is not None and not args.complete:
+        raise InputError("--up goes with --complete (it orients the cloud for the network)")
     points, std = gj.read_grasp_input(args.input, args.complete, args.checkpoint, args.seed,
-                                      args.num_samples)  # fmt: skip
+                                      args.num_samples, args.up)  # fmt: skip
     if args.uncertainty and std is None:
         raise InputError(
             f"{args.input}: --uncertainty needs per-point std: pass a completion .npz "
@@ -140,6 +142,45 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from jaxgrasp.grasp.pipeline import load_scorer
+    from jaxgrasp.viz.viewer import import_viser, serve
+    from jaxgrasp.viz.viewer_data import object_completion
+
+    import_viser()  # before any work: the optional extra is installed
+    if (args.result is None) == (args.object is None):
+        raise InputError("give exactly one of RESULT (a completion .npz) or --object NAME")
+    if args.object is not None and args.grasps is not None:
+        raise InputError("--grasps goes with a RESULT file, not with --object")
+    for name in ("top", "candidates", "passes"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"--port must be in [0, 65535], got {args.port}")
+    weights = None if args.grasps else load_scorer(args.scorer, args.scorer_weights)
+    if args.object is not None:
+        print(f"jaxgrasp: completing a view of {args.object} ({args.passes} MC passes)",
+              file=sys.stderr)  # fmt: skip
+        completion = object_completion(args.object, args.seed, args.passes, args.checkpoint)
+        # jaxgrasp.data's world frame: the table top is z = 0
+        plane, title = args.support_plane or (0.0, 0.0, 1.0, 0.0), args.object
+    else:
+        completion, plane, title = args.result, args.support_plane, None
+    handle = serve(completion, args.grasps, top=args.top, scorer=args.scorer,
+                   num_candidates=args.candidates, w_u=args.w_u, seed=args.seed,
+                   support_plane=plane, scorer_weights=weights, up=args.up,
+                   host=args.host, port=args.port, title=title, block=False)  # fmt: skip
+    print(f"jaxgrasp view: open {handle.url} (Ctrl+C to stop)", flush=True)
+    handle.wait()
+    return 0
+
+
+UP_HELP = (
+    "the up direction in the cloud's frame (default 0 0 1: z up); a camera-frame cloud: "
+    "the third row of T_world_cam's rotation"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxgrasp",
@@ -166,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     comp.add_argument("--std", default="point", choices=("point", "surface"),
                       help="point: each point's spread over the passes (the paper's); surface: "
                       "RMS distance of the mean point to each pass's cloud")  # fmt: skip
+    comp.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                      help=UP_HELP)  # fmt: skip
     comp.set_defaults(func=_cmd_complete)
 
     gr = sub.add_parser("grasp", help="grasps of a cloud, rescored by its uncertainty")
@@ -180,6 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--complete", action="store_true", help="complete a raw cloud first")
     gr.add_argument("--checkpoint", default=None, help="completion checkpoint for --complete")
     gr.add_argument("--num-samples", type=int, default=60, help="MC passes T for --complete")
+    gr.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                    help=UP_HELP)  # fmt: skip
     gr.add_argument("--candidate-samples", type=int, default=500, help="GPD's num_samples")
     gr.add_argument("--seed", type=int, default=0)
     gr.add_argument("--support-plane", type=float, nargs=4, default=None,
@@ -210,13 +255,40 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default=None, help="also write the JSON to this file")
     sim.set_defaults(func=_cmd_sim)
 
+    view = sub.add_parser("view", help="interactive 3D viewer in the browser (viser)")
+    view.add_argument("result", nargs="?", default=None,
+                      help="completion .npz (jaxgrasp complete / demo)")  # fmt: skip
+    view.add_argument("--object", default=None, help="instead of RESULT: a partial view of "
+                      "this object and its MC completion")  # fmt: skip
+    view.add_argument("--grasps", default=None, help="grasp JSON (jaxgrasp grasp --json) of "
+                      "RESULT; default: candidates found on RESULT by --scorer")  # fmt: skip
+    view.add_argument("--scorer", default="antipodal", choices=("antipodal", "gpd", "pointnet"))
+    view.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
+    view.add_argument("--candidates", type=int, default=50,
+                      help="candidate grasps re-ranked live by the W_u slider")  # fmt: skip
+    view.add_argument("--top", type=int, default=5, help="grasps drawn at first (paper: 5)")
+    view.add_argument("--w-u", type=float, default=None, help="initial W_u (default: 1e5 gpd, "
+                      "0.1 else)")  # fmt: skip
+    view.add_argument("--passes", type=int, default=60, help="MC dropout passes for --object")
+    view.add_argument("--checkpoint", default=None, help="completion checkpoint for --object")
+    view.add_argument("--seed", type=int, default=0)
+    view.add_argument("--support-plane", type=float, nargs=4, default=None,
+                      metavar=("A", "B", "C", "D"), help="the table in the file's frame, as for "
+                      "jaxgrasp grasp (--object: 0 0 1 0)")  # fmt: skip
+    view.add_argument("--up", default="+z", choices=("+x", "-x", "+y", "-y", "+z", "-z"),
+                      help="the scene's up axis (a camera-frame cloud: -y)")  # fmt: skip
+    view.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
+    view.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
+    view.set_defaults(func=_cmd_view)
+
     data = sub.add_parser("data", help="datasets of partial views, YCB download")
     dsub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")
     make = dsub.add_parser("make", help="render partial views into .npz shards")
     make.add_argument(
         "--objects",
         default="",
-        help="comma-separated names, or builtin, ycb, ycb:train, ycb:val, ycb:test",
+        help="comma-separated names or mesh files (meters), or builtin, ycb, ycb:train, "
+        "ycb:val, ycb:test, dir:FOLDER (its mesh files)",
     )
     make.add_argument("--procedural", type=int, default=0, help="add N procedural objects")
     make.add_argument("--views", type=int, default=4, help="views per object")

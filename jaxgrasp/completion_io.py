@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +30,7 @@ def completion_arrays(
         "checkpoint": np.array(f"{checkpoint_info['name']} sha256:{checkpoint_info['sha256']}"),
         "norm_center": np.asarray(result.norm_center, np.float32),
         "norm_scale": np.asarray(result.norm_scale, np.float32),
+        "norm_rotation": np.asarray(getattr(result, "norm_rotation", np.eye(3)), np.float32),
         "std_kind": np.array(std_kind),
     }
     if result.samples is not None:
@@ -43,9 +46,11 @@ def complete_files(
     num_samples: int = DEFAULT_NUM_SAMPLES,
     save_samples: bool = False,
     std_kind: str = "point",
+    up=None,
 ) -> list[Path]:
     """Complete each input cloud file into its output .npz, with one loaded model.
 
+    up: the up direction in the clouds' frame (see `models.complete`); None: z up.
     All inputs are read and checked before any work, so a bad file writes nothing.
     """
     import jax
@@ -62,7 +67,7 @@ def complete_files(
     for cloud, out in zip(clouds, outputs, strict=True):
         result = complete(model, cloud, jax.random.key(seed), num_samples=num_samples,
                           dropout=num_samples > 1, return_samples=save_samples,
-                          std_kind=std_kind)  # fmt: skip
+                          std_kind=std_kind, up=up)  # fmt: skip
         arrays = completion_arrays(result, seed, num_samples, info, std_kind)
         written.append(write_npz(out, **arrays))
     return written
@@ -76,8 +81,8 @@ def load_completion(path: str | os.PathLike) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: not a readable .npz ({e})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise InputError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
     missing = {"points", "std", "is_input"} - set(data)
     if missing:
         raise InputError(f"{path}: not a completion file, missing {sorted(missing)}")

@@ -224,6 +224,31 @@ def test_translation_and_scale_move_output_alike(model, baseline, partial_cloud)
     np.testing.assert_allclose(moved.norm_scale, baseline.norm_scale * scale, rtol=1e-5)
 
 
+@pytest.mark.parametrize("up", [(0.0, -1.0, 0.0), (0.3, 0.2, -0.9), (0.0, 0.0, -1.0)])
+def test_up_rotates_the_cloud_to_z_up_and_results_back(model, mc, partial_cloud, up):
+    """A cloud in a tilted frame with its `up` completes as the z-up cloud, in its own frame."""
+    from jaxgrasp.models.inference import up_rotation
+
+    R = up_rotation(up)
+    np.testing.assert_allclose(R @ (np.array(up) / np.linalg.norm(up)), [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    tilted = partial_cloud @ R  # rows R^T p: the same cloud in a frame where `up` is up
+    res = complete(model, tilted, jax.random.key(0), num_samples=T, return_samples=True, up=up)
+    np.testing.assert_allclose(res.points, np.asarray(mc.points) @ R, atol=2e-5)
+    np.testing.assert_allclose(res.samples, np.asarray(mc.samples) @ R, atol=2e-5)
+    np.testing.assert_allclose(res.std, mc.std, atol=2e-6)
+    np.testing.assert_allclose(res.norm_rotation, R, atol=1e-6)
+    net = (np.asarray(res.partial) - np.asarray(res.norm_center)) @ R.T / float(res.norm_scale)
+    net_ref = (np.asarray(mc.partial) - np.asarray(mc.norm_center)) / float(mc.norm_scale)
+    np.testing.assert_allclose(net, net_ref, atol=1e-5)  # the network saw the same cloud
+
+
+@pytest.mark.parametrize("up", [(0.0, 0.0, 0.0), (np.nan, 0.0, 1.0), (1.0, 0.0)])
+def test_bad_up(model, partial_cloud, up):
+    with pytest.raises(InputError, match="up"):
+        complete(model, partial_cloud, 0, num_samples=1, up=up)
+
+
 def test_small_cloud_points_repeated_evenly():
     rng = np.random.default_rng(1)
     padded, mask = prepare_partial(rng.uniform(-0.05, 0.05, (100, 3)), num_input=512)

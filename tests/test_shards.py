@@ -80,3 +80,40 @@ def test_resample_fps_equals_the_jax_fps():
     # fewer points than asked: every point, then repeats
     small = resample_fps(pts[:100])
     assert small.shape == (2048, 3) and len(np.unique(small, axis=0)) == 100
+
+
+def test_own_mesh_files(tmp_path):
+    """Mesh files are objects: views of them in shards, a split by file name, units checked."""
+    import trimesh
+
+    from jaxgrasp.data.objects import load_object, object_spec, resolve_object_list
+    from jaxgrasp.data.shards import split_for
+    from jaxgrasp.errors import InputError
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    trimesh.creation.box((0.05, 0.07, 0.12)).export(folder / "box_a.obj")
+    trimesh.creation.cylinder(0.03, 0.1).export(folder / "cyl_b.stl")
+    (folder / "notes.txt").write_text("not a mesh")
+    names = resolve_object_list(f"dir:{folder}")
+    assert [n.rsplit("/", 1)[-1] for n in names] == ["box_a.obj", "cyl_b.stl"]
+    assert object_spec(names[0]).source == "file"
+    assert np.allclose(load_object(names[0]).extents, [0.05, 0.07, 0.12])
+    assert split_for(names[0]) == split_for(str(tmp_path / "elsewhere" / "box_a.obj"))
+    report = make_dataset(names, tmp_path / "ds", CFG, progress=False)
+    data = load_shards(sorted((tmp_path / "ds").glob("*.npz")))
+    assert report.n_views == 4 and list(data["object"]) == [names[0]] * 2 + [names[1]] * 2
+    c = data["complete"][0]  # a posed box: its diagonal, whatever the pose
+    diag = np.linalg.norm([0.05, 0.07, 0.12])
+    assert np.linalg.norm(c - c.mean(0), axis=1).max() == pytest.approx(diag / 2, abs=0.005)
+
+    trimesh.creation.box((50.0, 70.0, 120.0)).export(folder / "in_mm.ply")
+    with pytest.raises(InputError, match="millimetres"):
+        load_object(str(folder / "in_mm.ply"))
+    with pytest.raises(InputError, match="not found"):
+        object_spec(str(folder / "missing.obj"))
+    (folder / "broken.obj").write_text("v 0 0 0\nf 1 1 1\n")
+    with pytest.raises(InputError, match="corrupt|parse"):
+        load_object(str(folder / "broken.obj"))
+    with pytest.raises(InputError, match="no mesh file"):
+        resolve_object_list(f"dir:{tmp_path / 'ds'}")

@@ -1,11 +1,14 @@
 """The one object registry: every object the package can use, by name.
 
-Three sources, tried in this order:
+Four sources, tried in this order:
+- "file": a path to your own mesh file (.obj, .ply, .stl, .off, .glb, .gltf), in meters,
 - "builtin": a fixed shape of `jaxgrasp.data.procedural` (`builtin_names()`),
 - "procedural": `proc_<family>_<seed>`, a generated shape of that family and seed,
 - "ycb": a YCB id (e.g. `025_mug`) from the folder in $JAXGRASP_YCB_ROOT (or `ycb_root`).
 
-All meshes are in meters, z up, resting on z = 0 in their own frame (YCB: the scan frame).
+Built-in, procedural and YCB meshes are in meters, z up, resting on z = 0 in their own frame
+(YCB: the scan frame). A mesh file is used in its own frame; views and trials place every
+object in one of its stable poses on the table anyway.
 """
 
 from __future__ import annotations
@@ -18,8 +21,12 @@ import trimesh
 from jaxgrasp.data import ycb
 from jaxgrasp.errors import InputError
 
-SOURCES = ("builtin", "procedural", "ycb")
+SOURCES = ("file", "builtin", "procedural", "ycb")
 PROCEDURAL_PREFIX = "proc_"
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+# Smallest extent of a mesh file: below 5 mm it is almost certainly in the wrong unit (or
+# nothing a 2F-85 could hold); above MAX_EXTENT_M it is millimetres.
+MIN_MESH_EXTENT_M = 0.005
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,10 @@ def object_spec(name: str, ycb_root: str | os.PathLike | None = None) -> ObjectS
     """Where object `name` comes from; InputError (with close matches) if it is unknown."""
     if not isinstance(name, str) or not name.strip():
         raise InputError(f"object name must be a non-empty string, got {name!r}")
+    if name.lower().endswith(MESH_SUFFIXES):
+        if not os.path.isfile(name):
+            raise InputError(f"mesh file {name} not found")
+        return ObjectSpec(name, "file")
     proc = _procedural()
     if name in proc.builtin_names():
         return ObjectSpec(name, "builtin")
@@ -78,6 +89,8 @@ def object_spec(name: str, ycb_root: str | os.PathLike | None = None) -> ObjectS
 def load_object(name: str, ycb_root: str | os.PathLike | None = None) -> trimesh.Trimesh:
     """The mesh of object `name` (meters, z up, resting on z = 0); a fresh copy each call."""
     spec = object_spec(name, ycb_root)
+    if spec.source == "file":
+        return load_mesh_file(name)
     if spec.source == "ycb":
         return ycb.load_ycb_mesh(name, ycb_root)
     proc = _procedural()
@@ -85,6 +98,48 @@ def load_object(name: str, ycb_root: str | os.PathLike | None = None) -> trimesh
         return proc.make_builtin(name)
     family, seed = proc.parse_procedural_name(name)
     return proc.make_object(family, seed)
+
+
+def load_mesh_file(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Your own mesh (a fresh copy), checked: parseable, not degenerate, and in meters
+    (extent between MIN_MESH_EXTENT_M and errors.MAX_EXTENT_M, else InputError naming the
+    likely unit). Its frame is kept."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from jaxgrasp.errors import MAX_EXTENT_M
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"mesh file {path} not found")
+    mesh = ycb._read_mesh(*ycb._file_key(path)).copy()
+    extent = float(np.max(mesh.extents))
+    if extent > MAX_EXTENT_M:
+        raise InputError(
+            f"mesh file {path}: extent {extent:.1f} exceeds {MAX_EXTENT_M:.0f} m; the mesh "
+            "looks like millimetres, scale it to meters (divide by 1000)"
+        )
+    if extent < MIN_MESH_EXTENT_M:
+        raise InputError(
+            f"mesh file {path}: extent {extent * 1000:.2f} mm is below "
+            f"{MIN_MESH_EXTENT_M * 1000:.0f} mm; is it in kilometres or a wrong unit? "
+            "Pass meters"
+        )
+    return mesh
+
+
+def mesh_files(folder: str | os.PathLike) -> list[str]:
+    """The mesh files (MESH_SUFFIXES) directly inside `folder`, sorted by name."""
+    from pathlib import Path
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise InputError(f"mesh folder {root} not found")
+    files = sorted(str(p) for p in root.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise InputError(f"mesh folder {root} holds no mesh file ({', '.join(MESH_SUFFIXES)})")
+    return files
 
 
 def procedural_names(n: int, seed: int = 0) -> list[str]:
@@ -132,7 +187,8 @@ def resolve_object_list(spec: str, ycb_root: str | os.PathLike | None = None) ->
 
     "builtin" (all built-ins), "ycb" (every YCB object in the manifest), "ycb:train" /
     "ycb:val" / "ycb:test" (a split of the shipped split file), "procedural:<n>" (n procedural
-    names, `procedural_names(n)`), or comma-separated names, each checked (duplicates dropped).
+    names, `procedural_names(n)`), "dir:<folder>" (every mesh file in the folder), or
+    comma-separated names and mesh file paths, each checked (duplicates dropped).
     """
     if not isinstance(spec, str) or not spec.strip():
         raise InputError("empty object list: give builtin, ycb, ycb:<split> or names a,b,c")
@@ -145,6 +201,8 @@ def resolve_object_list(spec: str, ycb_root: str | os.PathLike | None = None) ->
         return _split_names(spec[len("ycb:") :].strip(), ycb_root)
     if spec.startswith("procedural:"):
         return _procedural_count(spec)
+    if spec.startswith("dir:"):
+        return mesh_files(spec[len("dir:") :].strip())
     names = list(dict.fromkeys(n.strip() for n in spec.split(",") if n.strip()))
     if not names:
         raise InputError(f"empty object list {spec!r}")

@@ -93,13 +93,17 @@ def resample_fps(points: np.ndarray, n: int = PARTIAL_POINTS) -> np.ndarray:
 
 
 def split_for(name: str) -> str:
-    """The split an object belongs to: YCB by the shipped file, built-ins apart,
-    procedural objects 90/10 train/val by a hash of the name."""
+    """The split an object belongs to: YCB by the shipped file, built-ins apart, procedural
+    objects and mesh files 90/10 train/val by a hash of the name (a file's: its file name,
+    so the split does not depend on where the folder is)."""
     from jaxgrasp.data import procedural
+    from jaxgrasp.data.objects import MESH_SUFFIXES
     from jaxgrasp.data.ycb import load_split
 
     if name in procedural.builtin_names():
         return "builtin"
+    if name.lower().endswith(MESH_SUFFIXES):
+        return "val" if zlib.crc32(os.path.basename(name).encode()) % 10 == 0 else "train"
     if procedural.parse_procedural_name(name) is not None:
         return "val" if zlib.crc32(name.encode()) % 10 == 0 else "train"
     for split, names in load_split().items():

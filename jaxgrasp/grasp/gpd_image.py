@@ -420,8 +420,13 @@ def grasp_images(
     return jax.lax.map(one, hands, batch_size=batch_size)
 
 
-def _round_up(n: int, step: int = 256) -> int:
-    return step * max(1, -(-int(n) // step))
+def _round_up(n: int, step: int = 64, minimum: int = 256) -> int:
+    """n rounded up to a quarter-octave size (2^(k/4), then to a multiple of `step`), at
+    least `minimum`: at most 19% padding, and a few compiled sizes per octave, so that
+    clouds and hands of any size reuse a handful of compiled programs."""
+    n = max(int(n), minimum)
+    size = 2.0 ** (np.ceil(4 * np.log2(n) - 1e-9) / 4)
+    return max(int(step * -(-int(np.ceil(size)) // step)), n)
 
 
 def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
@@ -430,8 +435,8 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     """`grasp_images`, each image built from the points inside its hand's volume only.
 
     `volume_counts` gives the most points (and shadow points) any hand's volume holds; the
-    rows are compacted to that, rounded up to a multiple of 256 (few distinct compiled
-    sizes). Same images as `grasp_images` over every point; one host sync for the counts.
+    rows are compacted to that, rounded up by `_round_up` (a few compiled sizes per octave).
+    Same images as `grasp_images` over every point; one host sync for the counts.
     """
     hands = (rots, samples, bottoms, centers)
     n_pts, n_sh = (int(np.max(c)) for c in volume_counts(points, mask, shadow, shadow_mask, *hands))

@@ -90,14 +90,14 @@ def _is_completion(path: Path) -> bool:
         return False
 
 
-def _complete(cloud: np.ndarray, checkpoint, seed: int, num_passes: int):
+def _complete(cloud: np.ndarray, checkpoint, seed: int, num_passes: int, up=None):
     """MC dropout completion of a raw cloud: (points (D, 3), std (D,)) in its frame."""
     import jax
 
     from jaxgrasp.models import complete, default_checkpoint_dir, load_checkpoint
 
     model, _, _ = load_checkpoint(Path(checkpoint) if checkpoint else default_checkpoint_dir())
-    result = complete(model, cloud, jax.random.key(seed), num_samples=num_passes)
+    result = complete(model, cloud, jax.random.key(seed), num_samples=num_passes, up=up)
     return np.asarray(result.points, np.float32), np.asarray(result.std, np.float32)
 
 
@@ -107,12 +107,14 @@ def read_grasp_input(
     checkpoint: str | os.PathLike | None = None,
     seed: int = 0,
     num_passes: int = MC_PASSES,
+    up=None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """(points (N, 3), std (N,) or None) of a completion file or a raw cloud file, meters.
 
     A completion .npz gives its MC mean points and per-point std. A raw cloud (.ply, .pcd,
     .npy, .npz) is completed first when `complete` (the checkpoint folder, default the
-    shipped one; `num_passes` MC dropout passes), else returned with std None (unknown).
+    shipped one; `num_passes` MC dropout passes; `up`: the up direction in the cloud's frame,
+    see `models.complete`), else returned with std None (unknown).
     InputError for a missing or malformed file, or `complete` on a completion file.
     """
     from jaxgrasp.completion_io import load_completion
@@ -134,7 +136,7 @@ def read_grasp_input(
         raise InputError(f"MC passes: expected a positive integer, got {num_passes!r}")
     from jaxgrasp.models.inference import MIN_POINTS as MIN_PARTIAL
 
-    return _complete(read_cloud(path, min_points=MIN_PARTIAL), checkpoint, seed, num_passes)
+    return _complete(read_cloud(path, min_points=MIN_PARTIAL), checkpoint, seed, num_passes, up)
 
 
 def format_table(result: GraspResult, top: int = 5) -> str:

@@ -230,35 +230,36 @@ def _gpd_shadow_points(points, camera, key) -> tuple[np.ndarray, np.ndarray]:
     return out, np.arange(size) < len(shadow)
 
 
-def _score_gpd(model, points, normals, cands, idx, camera, key):
+def _score_gpd(model, points, normals, mask, cands, idx, camera, key):
     from jaxgrasp.grasp.gpd_image import hand_images
     from jaxgrasp.grasp.gpd_net import gpd_score
 
-    shadow, shadow_mask = _gpd_shadow_points(points, camera, key)
-    mask = np.ones(points.shape[0], bool)
+    shadow, shadow_mask = _gpd_shadow_points(np.asarray(points)[mask], camera, key)
     hands = (cands.rotations[idx], cands.samples[idx], cands.bottoms[idx], cands.centers[idx])
     images = hand_images(points, normals, mask, shadow, shadow_mask, *hands,
                          batch_size=_GPD_IMAGE_BATCH)  # fmt: skip
     return gpd_score(model, images)
 
 
-def _score_pointnet(model, points, poses, geom: HandGeometry, key):
+def _score_pointnet(model, points, mask, poses, geom: HandGeometry, key):
     from jaxgrasp.grasp.gripper import closing_region
     from jaxgrasp.grasp.pointnet import MIN_REGION_POINTS, N_POINTS, crop_to_grippers
     from jaxgrasp.grasp.pointnet import pointnet_score as score
 
     region = closing_region(geom, geom.max_aperture)
-    crops, masks = crop_to_grippers(points, poses, region, N_POINTS, key)
+    crops, masks = crop_to_grippers(points, poses, region, N_POINTS, key, point_mask=mask)
     enough = jnp.sum(masks, axis=1) >= MIN_REGION_POINTS
     return score(model, crops, enough), enough
 
 
-def score_candidates(scorer, model, points, normals, cands, key, camera=None):
+def score_candidates(scorer, model, points, normals, cands, key, camera=None, mask=None):
     """Scores (C,) float32 of every candidate slot and which are scored (C,) bool.
 
     Only valid candidates are scored (in one bucket of padded size); the others, and those
-    a scorer rejects (pointnet: too few points), get -inf and False.
+    a scorer rejects (pointnet: too few points), get -inf and False. mask (N,): False for
+    padding points (None: all points are real).
     """
+    mask = np.ones(points.shape[0], bool) if mask is None else np.asarray(mask, bool)
     valid = np.asarray(cands.valid)
     scores, ok = np.full(valid.shape, -np.inf, np.float32), np.zeros(valid.shape, bool)
     real = np.flatnonzero(valid)
@@ -267,12 +268,11 @@ def score_candidates(scorer, model, points, normals, cands, key, camera=None):
     idx, slot = _padded(real)
     poses = cands.poses[idx]
     if scorer == "antipodal":
-        mask = np.ones(points.shape[0], bool)
         s, good = antipodal_quality_poses(points, normals, mask, poses, slot, cands.geom), slot
     elif scorer == "gpd":
-        s, good = _score_gpd(model, points, normals, cands, idx, camera, key), slot
+        s, good = _score_gpd(model, points, normals, mask, cands, idx, camera, key), slot
     else:
-        s, good = _score_pointnet(model, points, poses, cands.geom, key)
+        s, good = _score_pointnet(model, points, mask, poses, cands.geom, key)
     s, good = np.asarray(s, np.float32)[: len(real)], np.asarray(good, bool)[: len(real)]
     scores[real], ok[real] = np.where(good, s, -np.inf), good
     return scores, ok
@@ -282,20 +282,36 @@ def score_candidates(scorer, model, points, normals, cands, key, camera=None):
 
 
 @partial(jax.jit, static_argnames=("num", "geom", "reduction"))
-def _select_rescore(scores, ok, poses, widths, points, std, w_u, num, geom, reduction):
+def _select_rescore(scores, ok, poses, widths, points, std, point_mask, w_u, num, geom,
+                    reduction):  # fmt: skip
     """The `num` best scored candidates (fixed shape, mask `keep`) and Algorithm 1 on them."""
     top_s, top_i = jax.lax.top_k(jnp.where(ok, scores, -jnp.inf), num)
     keep = ok[top_i]
     cps = contact_points(poses[top_i], widths[top_i], geom)
-    point_mask = jnp.ones(points.shape[:1], bool)
     s = jnp.where(keep, top_s, 0.0)
     res = rescore_arrays(s, cps, points, std, w_u, point_mask, keep, reduction=reduction)
     return top_i, keep, cps, res
 
 
-def _robust(samples, cps, keep, kappa: float):
+def _robust(samples, cps, keep, kappa: float, point_mask):
     """Robust support score of the padded top grasps over the MC samples (T, N, 3)."""
-    return robust_score(support_quality, samples, cps, kappa=kappa, grasp_mask=keep)
+    return robust_score(support_quality, samples, cps, point_mask, kappa=kappa, grasp_mask=keep)
+
+
+def _pad_cloud(pts, std, samples):
+    """The cloud padded to `bucket(N)` points (copies of its first point, masked out), so
+    that clouds of nearby sizes share compiled shapes: (pts, std, samples, mask)."""
+    n = len(pts)
+    size = bucket(n)
+    mask = np.arange(size) < n
+    if size == n:
+        return pts, std, samples, mask
+    pad = lambda a, axis: np.concatenate(
+        [a, np.repeat(np.take(a, [0], axis=axis), size - n, axis=axis)], axis=axis)  # fmt: skip
+    pts = pad(np.asarray(pts, np.float32), 0)
+    std = None if std is None else np.concatenate([std, np.zeros(size - n, std.dtype)])
+    samples = None if samples is None else pad(np.asarray(samples), 1)
+    return pts, std, samples, mask
 
 
 # ------------------------------------------------------------------------- the public call
@@ -402,16 +418,19 @@ def detect_grasps(
         points, std, scorer, num, w_u, reduction, camera_position, samples
     )
     model = load_scorer(scorer, scorer_weights)
+    n_real = len(pts)
+    pts, std, samples, mask = _pad_cloud(pts, std, samples)
     # Detection keeps hands that fail the antipodal test, as GPD's detector does (it only
     # labels with that test): on a single view most hands see one side of the object, and
     # the scorer, not a hard filter, decides.
     cfg = DETECTION_CONFIG if candidate_config is None else candidate_config
     key = jax.random.key(seed) if key is None else key
     k_cand, k_score = jax.random.split(key)
-    normals = estimate_cloud_normals(pts, None, cam, k=min(cfg.normals_k, len(pts)),
+    normals = estimate_cloud_normals(pts, mask, cam, k=min(cfg.normals_k, n_real),
                                      radius=cfg.normals_radius)  # fmt: skip
     plane = check_support_plane(support_plane)
-    cands = grasp_candidates(pts, normals, viewpoint=cam, key=k_cand, config=cfg, geom=geom)
+    cands = grasp_candidates(pts, normals, mask, viewpoint=cam, key=k_cand, config=cfg,
+                             geom=geom)  # fmt: skip
     filters = {name: int(v) for name, v in cands.removed.items()}
     if plane is not None:
         above = np.asarray(_above_plane(cands.poses, jnp.asarray(hand_box_corners(geom)),
@@ -420,7 +439,7 @@ def detect_grasps(
         filters[TABLE_FILTER] = int(np.sum(valid & ~above))
         removed = {**cands.removed, TABLE_FILTER: jnp.int32(filters[TABLE_FILTER])}
         cands = dataclasses.replace(cands, valid=jnp.asarray(valid & above), removed=removed)
-    scores, ok = score_candidates(scorer, model, pts, normals, cands, k_score, cam)
+    scores, ok = score_candidates(scorer, model, pts, normals, cands, k_score, cam, mask)
     if scorer == "pointnet":
         filters[POINTNET_FILTER] = int(np.sum(np.asarray(cands.valid) & ~ok))
     message = explain(cands)
@@ -429,9 +448,9 @@ def detect_grasps(
     applied = w if (uncertainty and std is not None) else 0.0
     std_arr = np.zeros(len(pts), np.float32) if std is None else std
     top_i, keep, cps, res = _select_rescore(
-        scores, ok, cands.poses, cands.widths, pts, std_arr, jnp.float32(applied),
+        scores, ok, cands.poses, cands.widths, pts, std_arr, mask, jnp.float32(applied),
         num=min(num, len(scores)), geom=geom, reduction=reduction,
     )  # fmt: skip
-    robust = None if samples is None else _robust(samples, cps, keep, kappa)
+    robust = None if samples is None else _robust(samples, cps, keep, kappa, mask)
     return _result(top_i, keep, cps, res, robust, cands, applied, scorer, reduction, filters,
                    message)  # fmt: skip

@@ -361,11 +361,13 @@ def _resample_slots(mask, n_points: int, key):
 
 
 @functools.partial(jax.jit, static_argnames=("region", "n_points"))
-def _crop(points, T_frame_grasp, region: ClosingRegion, n_points: int, key):
+def _crop(points, T_frame_grasp, region: ClosingRegion, n_points: int, key, point_mask=None):
     R, t = T_frame_grasp[:3, :3], T_frame_grasp[:3, 3]
     local = (points - t) @ R  # rows: R^T (p - t), the grasp frame
     centre = jnp.array([region.x_center, 0.0, 0.0], dtype=jnp.float32)
     mask = jnp.all(jnp.abs(local - centre) < region.half_extents, axis=-1)
+    if point_mask is not None:
+        mask = mask & point_mask
     idx = _resample_slots(mask, n_points, key)
     pts = local[idx] @ GRASP_TO_POINTNETGPD
     return jnp.where(mask.any(), pts, 0.0), mask
@@ -413,10 +415,10 @@ def crop_to_gripper(
 
 
 @functools.partial(jax.jit, static_argnames=("region", "n_points"))
-def _crop_many(points, T, region, n_points, keys):
+def _crop_many(points, T, region, n_points, keys, point_mask=None):
     if keys is None:
-        return jax.vmap(lambda Ti: _crop(points, Ti, region, n_points, None))(T)
-    return jax.vmap(lambda Ti, ki: _crop(points, Ti, region, n_points, ki))(T, keys)
+        return jax.vmap(lambda Ti: _crop(points, Ti, region, n_points, None, point_mask))(T)
+    return jax.vmap(lambda Ti, ki: _crop(points, Ti, region, n_points, ki, point_mask))(T, keys)
 
 
 def crop_to_grippers(
@@ -425,11 +427,18 @@ def crop_to_grippers(
     region: ClosingRegion = POINTNETGPD_REGION,
     n_points: int = N_POINTS,
     key: PRNGKeyArray | None = None,
+    point_mask: Bool[ArrayLike, " N"] | None = None,
 ) -> tuple[Float[Array, "G n 3"], Bool[Array, "G N"]]:
     """`crop_to_gripper` for G grasps of one cloud: (G, n_points, 3) points and (G, N) masks.
-    With a key, grasp g uses jax.random.split(key, G)[g]."""
+    With a key, grasp g uses jax.random.split(key, G)[g]. point_mask (N,): False for padding
+    points, which no crop takes."""
     points, T = _check_crop_inputs(points, T_frame_grasp, region, n_points)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise InputError(f"T_frame_grasp: expected shape (G, 4, 4), got {T.shape}")
+    if point_mask is not None:
+        point_mask = jnp.asarray(point_mask, bool)
+        if point_mask.shape != points.shape[:1]:
+            raise InputError(f"point_mask: expected shape ({len(points)},), got "
+                             f"{point_mask.shape}")  # fmt: skip
     keys = None if key is None else jax.random.split(key, T.shape[0])
-    return _crop_many(points, T, region, n_points, keys)
+    return _crop_many(points, T, region, n_points, keys, point_mask)

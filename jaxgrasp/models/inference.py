@@ -7,6 +7,9 @@ before the first dropout) runs once, and `decode` runs as one `vmap` over T drop
 
 Normalisation: the network sees the sampled partial centred on its centroid and scaled so
 its farthest point lies on the unit sphere; results are mapped back to the caller's frame.
+The network was trained on gravity-aligned clouds (z up, any yaw): it is not rotation
+invariant. A cloud in another frame (a camera's, say) needs `up`, the up direction in that
+frame: the cloud is rotated to z up for the network and the results rotated back.
 """
 
 from __future__ import annotations
@@ -44,7 +47,9 @@ class CompletionResult:
     is_input: (D,) bool, True for the last P points (the network input, std exactly 0).
     samples: (T, D, 3) every pass, when asked for; else None.
     partial: (P, 3) the sampled input cloud the network saw.
-    norm_center: (3,) and norm_scale (): network frame = (caller frame - center) / scale.
+    norm_center: (3,), norm_scale () and norm_rotation (3, 3): network frame =
+      norm_rotation (caller frame - center) / scale (norm_rotation is the identity unless
+      `complete` was given `up`).
     Point i of every sample comes from the same coarse point and folding seed.
     """
 
@@ -55,6 +60,7 @@ class CompletionResult:
     partial: Float[Array, "p 3"]
     norm_center: Float[Array, " 3"]
     norm_scale: Float[Array, ""]
+    norm_rotation: Float[Array, "3 3"]
 
 
 def fit_normalization(points: Float[Array, "p 3"]) -> tuple[Float[Array, " 3"], Float[Array, ""]]:
@@ -167,7 +173,34 @@ def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_
     points = denormalize(mean, center, scale).at[cfg.num_folded :].set(partial)
     if samples is not None:
         samples = samples.at[:, cfg.num_folded :].set(partial)
-    return CompletionResult(points, std * scale, is_input, samples, partial, center, scale)
+    return CompletionResult(points, std * scale, is_input, samples, partial, center, scale,
+                            jnp.eye(3, dtype=jnp.float32))  # fmt: skip
+
+
+def up_rotation(up) -> np.ndarray:
+    """The rotation R (3, 3) float32 taking the unit vector along `up` (3,) to +z, the least
+    rotation that does (about up x z); InputError for a zero or non-finite vector."""
+    u = np.asarray(up, np.float64)
+    if u.shape != (3,) or not np.isfinite(u).all() or np.linalg.norm(u) < 1e-9:
+        raise InputError(f"up: expected a non-zero direction of 3 finite numbers, got {up!r}")
+    u = u / np.linalg.norm(u)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(u @ z)
+    if c < -1 + 1e-12:  # up = -z: half a turn about x
+        return np.diag([1.0, -1.0, -1.0]).astype(np.float32)
+    v = np.cross(u, z)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return (np.eye(3) + K + K @ K / (1 + c)).astype(np.float32)
+
+
+@jax.jit
+def _rotated_back(result: CompletionResult, R) -> CompletionResult:
+    """A result computed on the cloud rotated by R (rows x R^T), in the caller's frame."""
+    back = lambda a: None if a is None else a @ R
+    return dataclasses.replace(
+        result, points=back(result.points), samples=back(result.samples),
+        partial=back(result.partial), norm_center=result.norm_center @ R, norm_rotation=R,
+    )  # fmt: skip
 
 
 def _as_key(key):
@@ -205,14 +238,16 @@ def complete(
     dropout: bool = True,
     return_samples: bool = False,
     std_kind: str = "point",
+    up=None,
 ) -> CompletionResult:
     """Complete a partial cloud and measure per-point uncertainty by MC dropout.
 
     Args:
       model_or_params: a `CompletionNet` or its `nnx.split` (graphdef, params).
-      partial: (N, 3) partial cloud, any frame, meters, N >= 64. Larger than cfg.num_input:
-        farthest-point sampled to it; smaller: every point used and repeated evenly; more
-        than 100 000 points: uniformly subsampled first (logged).
+      partial: (N, 3) partial cloud, meters, N >= 64, in a gravity-aligned frame (z up) or
+        with `up`. Larger than cfg.num_input: farthest-point sampled to it; smaller: every
+        point used and repeated evenly; more than 100 000 points: uniformly subsampled first
+        (logged).
       key: a JAX PRNG key (or an int seed) for the dropout masks. Same key, same result.
       num_samples: T, the number of dropout passes (static: one compile per value).
       dropout: False gives the deterministic network; with num_samples=1 that is the
@@ -223,6 +258,11 @@ def complete(
         the mean point to the nearest point of each pass; it ignores points sliding along the
         surface and tracks the error better (eval/completion.py reports both). Input points
         have std 0 in both.
+      up: (3,) the up direction (against gravity) in the cloud's frame, e.g. for a cloud in
+        the camera frame T_world_cam[:3, :3].T @ (0, 0, 1) = T_world_cam[2, :3]. None: the
+        frame is z up. The network sees the cloud rotated to z up (`up_rotation`); every
+        output is rotated back, so results stay in the cloud's frame. The network is not
+        rotation invariant: a camera-frame cloud without `up` completes badly.
 
     One jitted call: sampling, normalisation and the encoder run once; the T decoder passes
     run as one vmap. Output point i of every pass comes from the same coarse point and folding
@@ -234,9 +274,13 @@ def complete(
     """
     graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
     key = _as_key(key)
+    R = None if up is None else up_rotation(up)
+    if R is not None:
+        partial = check_cloud(partial, "partial", min_points=MIN_POINTS) @ R.T
     padded, mask = prepare_partial(partial, cfg.num_input, seed=_key_seed(key))
-    return _complete(graphdef, params, padded, mask, key, int(num_samples), bool(dropout),
-                     bool(return_samples), std_kind)  # fmt: skip
+    result = _complete(graphdef, params, padded, mask, key, int(num_samples), bool(dropout),
+                       bool(return_samples), std_kind)  # fmt: skip
+    return result if R is None else _rotated_back(result, jnp.asarray(R))
 
 
 @_partial(jax.jit, static_argnames=("graphdef", "num_samples", "dropout", "std_kind"))
