@@ -138,7 +138,7 @@ def test_images_float32_geometry(vectors):
     assert (image == ref).mean() > 0.98
 
 
-def test_vmap_equals_single_and_empty_crop(vectors):
+def test_vmap_equals_single_and_empty_crop(vectors, monkeypatch):
     pts, nrm, mask, sh, sh_mask, rot, sample, bottom, center = _scene_args(vectors, 0, np.float32)
     c, s = np.cos(0.4), np.sin(0.4)
     about_approach = np.array([[1, 0, 0], [0, c, -s], [0, s, c]], np.float32)
@@ -157,6 +157,12 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     compact = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, max_points=n_pts,
                            max_shadow=max(n_sh, 1))  # fmt: skip
     np.testing.assert_array_equal(np.asarray(compact), batch)
+    # Hands imaged in groups of similar volume counts come back in their order, same bits.
+    import jaxgrasp.grasp.gpd_image as gi
+
+    monkeypatch.setattr(gi, "MIN_GROUP", 1)
+    grouped = gi.hand_images(pts, nrm, mask, sh, sh_mask, *hands, groups=3)
+    np.testing.assert_array_equal(np.asarray(grouped), batch)
     # Both evaluation orders of the per-pixel running updates give the same bits.
     for order in ORDERS:
         again = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, order=order)

@@ -429,22 +429,39 @@ def _round_up(n: int, step: int = 64, minimum: int = 256) -> int:
     return max(int(step * -(-int(np.ceil(size)) // step)), n)
 
 
+HAND_GROUPS = 4  # hands are imaged in this many groups of similar volume counts
+MIN_GROUP = 64  # ... each of at least this many hands (fewer hands: one group)
+
+
 def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
                 geom: ImageGeometry = ImageGeometry(), batch_size: int | None = 32,
-                order: str | None = None) -> UInt8[Array, "g size size 15"]:  # fmt: skip
+                order: str | None = None,
+                groups: int = HAND_GROUPS) -> UInt8[Array, "g size size 15"]:  # fmt: skip
     """`grasp_images`, each image built from the points inside its hand's volume only.
 
-    `volume_counts` gives the most points (and shadow points) any hand's volume holds; the
-    rows are compacted to that, rounded up by `_round_up` (a few compiled sizes per octave).
-    Same images as `grasp_images` over every point; one host sync for the counts.
+    `volume_counts` gives the points (and shadow points) each hand's volume holds. Hands are
+    sorted by that count and cut into `groups` equal groups (when each has MIN_GROUP hands);
+    each group's rows are compacted to its own largest count, rounded up by `_round_up` (a
+    few compiled sizes per octave). The counts vary about 2x between hands, so a hand with
+    few points no longer pays for the fullest one. Same images as `grasp_images` over every
+    point, in the hands' order; one host sync for the counts.
     """
-    hands = (rots, samples, bottoms, centers)
-    n_pts, n_sh = (int(np.max(c)) for c in volume_counts(points, mask, shadow, shadow_mask, *hands))
-    return grasp_images(
-        points, normals, mask, shadow, shadow_mask, *hands, geom=geom, batch_size=batch_size,
-        max_points=min(_round_up(n_pts), np.shape(points)[0]),
-        max_shadow=min(_round_up(n_sh), np.shape(shadow)[0]), order=order,
-    )  # fmt: skip
+    hands = tuple(jnp.asarray(h) for h in (rots, samples, bottoms, centers))
+    n_pts, n_sh = (np.asarray(c) for c in volume_counts(points, mask, shadow, shadow_mask, *hands))
+    g = len(n_pts)
+    k = groups if groups >= 1 and g >= groups * MIN_GROUP else 1
+    parts, order_all = [], np.argsort(n_pts + n_sh, kind="stable")
+    for ids in np.array_split(order_all, k):
+        sub = hands if k == 1 else tuple(h[ids] for h in hands)
+        parts.append(grasp_images(
+            points, normals, mask, shadow, shadow_mask, *sub, geom=geom, batch_size=batch_size,
+            max_points=min(_round_up(n_pts[ids].max(initial=0)), np.shape(points)[0]),
+            max_shadow=min(_round_up(n_sh[ids].max(initial=0)), np.shape(shadow)[0]),
+            order=order,
+        ))  # fmt: skip
+    if k == 1:
+        return parts[0]
+    return jnp.concatenate(parts)[np.argsort(order_all)]
 
 
 def gpd_shadow(
