@@ -496,14 +496,17 @@ def main() -> int:
     p.add_argument("--same-process", action="store_true",
                    help="run every object in this process (default: each in a child process: "
                    "a long run's compiled shapes otherwise pile up in memory)")  # fmt: skip
+    p.add_argument("--cache-only", action="store_true", help=argparse.SUPPRESS)  # a child's run
     args = p.parse_args()
+    t0 = time.perf_counter()
     if len(args.objects) > 1 and not args.same_process:
         # One child per object still to do (its results are cached in --out), then the
-        # summary from the cache here.
+        # summary from the cache here; the children write no summary of their own.
         for name in args.objects:
             if not _cached(args, name):
                 argv = _without_objects(sys.argv[1:])
-                child = subprocess.run([sys.executable, __file__, *argv, "--objects", name])
+                child = subprocess.run([sys.executable, __file__, *argv, "--objects", name,
+                                        "--cache-only"])  # fmt: skip
                 if child.returncode:
                     return child.returncode
 
@@ -517,7 +520,6 @@ def main() -> int:
         return 2
     weights = {s: load_scorer(s) for s in args.scorers}
     ms = methods(args.scorers)
-    t0 = time.perf_counter()
     done = {}
     for name in args.objects:
         t = time.perf_counter()
@@ -528,6 +530,8 @@ def main() -> int:
         print(f"{name}: {time.perf_counter() - t:.0f} s, {d['simulated_grasps']} grasps "
               f"simulated; P@5 {line}", flush=True)  # fmt: skip
     total = time.perf_counter() - t0
+    if args.cache_only:
+        return 0
     summary = summarise(done, ms)
     import jax
     import mujoco

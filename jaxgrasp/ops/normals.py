@@ -78,9 +78,10 @@ def _viewpoint(viewpoint) -> tuple[Array, bool]:
     """(viewpoint as float32 (3,), or zeros when None; whether one was given)."""
     if viewpoint is None:
         return jnp.zeros((3,), dtype=jnp.float32), False
-    if tuple(jnp.shape(viewpoint)) != (3,):
-        raise InputError(f"viewpoint: expected shape (3,), got {tuple(jnp.shape(viewpoint))}")
-    return jnp.asarray(viewpoint, dtype=jnp.float32), True
+    v = jnp.asarray(viewpoint, dtype=jnp.float32)
+    if v.shape != (3,):
+        raise InputError(f"viewpoint: expected shape (3,), got {v.shape}")
+    return v, True
 
 
 def estimate_normals(
