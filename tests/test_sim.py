@@ -221,3 +221,28 @@ def test_ycb_hulls_are_within_mjx_limits(ycb_root, menagerie_root):
     assert 0.05 < obj.mass < 0.3  # 138 cm^3 of mug at 800 kg/m^3
     scene = build_scene(obj)
     assert len(scene.object_geoms) == len(obj.hulls)
+
+
+def test_thin_hull_keeps_the_volume_of_a_many_vertex_box():
+    # a box whose faces carry points 0.2 mm proud of them, like a V-HACD part of a carton:
+    # about a hundred hull vertices, most of them nearly coplanar
+    rng = np.random.default_rng(0)
+    half = np.array([0.045, 0.05, 0.015])
+    u = rng.uniform(-1, 1, (300, 3))
+    axis = rng.integers(0, 3, 300)
+    u[np.arange(300), axis] = np.sign(rng.uniform(-1, 1, 300))
+    v = u * half + np.eye(3)[axis] * u[np.arange(300), axis, None] * 2e-4
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half
+    v = np.vstack([corners, v])
+    hull = trimesh.convex.convex_hull(v)
+    thin, kept = objects.thin_hull(hull.vertices)
+    assert len(thin) <= objects.MAX_HULL_VERTICES and kept > 0.99
+    assert trimesh.convex.convex_hull(thin).volume == pytest.approx(kept * hull.volume, rel=1e-9)
+    assert np.all(hull.contains(thin * 0.999 + hull.centroid * 0.001))  # inside the hull
+    (fitted,) = objects.fit_hull(hull.vertices)  # thinned: one hull, not a dozen cut pieces
+    assert len(fitted) <= objects.MAX_HULL_VERTICES
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.03)  # 642 vertices
+    pieces = objects.fit_hull(ball.vertices)
+    assert all(len(p) <= objects.MAX_HULL_VERTICES for p in pieces)
+    volume = sum(trimesh.convex.convex_hull(p).volume for p in pieces)
+    assert volume >= objects.MIN_THINNED_VOLUME * ball.convex_hull.volume * (1 - 1e-9)

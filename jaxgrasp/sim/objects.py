@@ -8,8 +8,11 @@ collisions (64 against primitives), so every hull here has at most MAX_HULL_VERT
 
 Where the hulls come from:
 - YCB: the V-HACD parts of collision_vhacd.obj (up to 64 vertices each); a part with more
-  than MAX_HULL_VERTICES is cut by planes into convex pieces (`split_hull`: exact, the pieces'
-  union is the part) until each piece is within the limit.
+  than MAX_HULL_VERTICES is thinned to that many of its vertices (`thin_hull`, least volume
+  lost first) when that keeps MIN_THINNED_VOLUME of its volume, else cut by planes into
+  convex pieces (`split_hull`: exact, the pieces' union is the part) until each piece is
+  within the limit (`fit_hull` chooses). Thinning keeps the hull count low: the gelatin box
+  is 1 hull instead of 25 pieces, the cracker box 2 instead of 37.
 - built-in / procedural: a convex mesh whose hull is already small is its own hull (the box:
   8 vertices); any other is decomposed by CoACD (Wei et al. 2022) with max_ch_vertex =
   MAX_HULL_VERTICES; results are cached on disk by mesh content (CACHE_ENV).
@@ -39,6 +42,14 @@ MAX_HULL_VERTICES = 32
 # compile time and memory grow with the count. The densest YCB decompositions (bowl, chain)
 # have 80 parts, ~100 after splitting.
 MAX_HULLS = 128
+# A hull with more than MAX_HULL_VERTICES vertices is first thinned (`thin_hull`: the
+# vertices whose removal loses least volume go first); when the thinned hull keeps at least
+# this share of the volume (0.95: about 0.3 mm of surface on a 6 cm object, below the
+# camera's noise), it replaces the hull, else the hull is cut into exact pieces
+# (`split_hull`). Cutting multiplies the hulls (a 64-vertex V-HACD part of a box became 12-25
+# pieces), and MJX's cost grows with every hull x robot geom pair.
+MIN_THINNED_VOLUME = 0.95
+THIN_FROM = 128  # larger hulls are first reduced to this many extreme vertices
 # A hull thinner than this (m^3) is degenerate: MuJoCo's qhull fails or gives a flat mesh.
 MIN_HULL_VOLUME = 1e-10
 # A mesh whose volume is this close to its hull's is treated as convex.
@@ -105,6 +116,37 @@ def reduce_hull(vertices, max_vertices: int = MAX_HULL_VERTICES) -> np.ndarray:
         chosen.append(int(np.argmax(d)))
         d = np.minimum(d, np.linalg.norm(v - v[chosen[-1]], axis=1))
     return np.asarray(_hull(v[chosen]).vertices, dtype=np.float64)
+
+
+def thin_hull(vertices, max_vertices: int = MAX_HULL_VERTICES) -> tuple[np.ndarray, float]:
+    """(hull vertices (V, 3), V <= max_vertices, and the share of the volume they keep): a
+    subset of the hull's vertices, removing one at a time the vertex whose removal loses
+    least volume. The result lies inside the hull and keeps its extremes."""
+    from scipy.spatial import ConvexHull
+
+    v = np.asarray(_hull(vertices).vertices, dtype=np.float64)
+    full = ConvexHull(v).volume
+    if len(v) > THIN_FROM:  # the greedy search is quadratic: start from the extremes
+        v = reduce_hull(v, THIN_FROM)
+    keep = list(range(len(v)))
+    while len(keep) > max_vertices:
+        vols = [ConvexHull(v[keep[:i] + keep[i + 1 :]]).volume for i in range(len(keep))]
+        keep.pop(int(np.argmax(vols)))
+    out = np.asarray(_hull(v[keep]).vertices, dtype=np.float64)
+    return out, float(ConvexHull(out).volume / full)
+
+
+def fit_hull(vertices, max_vertices: int = MAX_HULL_VERTICES) -> list:
+    """Convex pieces within max_vertices for one convex part: the part itself when small
+    enough, else its thinned hull (`thin_hull`) when that keeps MIN_THINNED_VOLUME of the
+    volume, else the exact pieces of `split_hull`."""
+    hull = _hull(vertices)
+    if len(hull.vertices) <= max_vertices:
+        return [np.asarray(hull.vertices, dtype=np.float64)]
+    thinned, kept = thin_hull(hull.vertices, max_vertices)
+    if kept >= MIN_THINNED_VOLUME:
+        return [thinned]
+    return split_hull(hull.vertices, max_vertices)
 
 
 def split_hull(vertices, max_vertices: int = MAX_HULL_VERTICES, _depth: int = 0) -> list:
@@ -244,13 +286,13 @@ def procedural_hulls(mesh: trimesh.Trimesh) -> list[np.ndarray]:
 
 
 def ycb_hulls(name: str, ycb_root=None) -> list[np.ndarray]:
-    """The V-HACD parts of a YCB object, each cut into pieces within MAX_HULL_VERTICES."""
+    """The V-HACD parts of a YCB object, each within MAX_HULL_VERTICES (`fit_hull`)."""
     from jaxgrasp.data.ycb import load_ycb_collision_parts
 
     hulls = []
     for part in load_ycb_collision_parts(name, ycb_root):
         if part.convex_hull.volume > MIN_HULL_VOLUME:
-            hulls += split_hull(part.vertices)
+            hulls += fit_hull(part.vertices)
     return hulls
 
 
