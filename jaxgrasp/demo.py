@@ -36,18 +36,6 @@ class _Timer:
         return out
 
 
-def _view(object_name: str, seed: int):
-    from jaxgrasp.data.objects import load_object
-    from jaxgrasp.data.shards import DatasetConfig, draw_view
-
-    mesh = load_object(object_name)
-    cfg = DatasetConfig(seed=seed)
-    view = draw_view(object_name, mesh, 0, cfg)
-    if view is None:
-        raise InputError(f"{object_name}: no usable view in {cfg.max_attempts} attempts")
-    return view
-
-
 def _load(checkpoint):
     """(model, info) of the given or the shipped checkpoint; None when none is shipped."""
     from jaxgrasp.models import default_checkpoint_dir, load_checkpoint
@@ -76,6 +64,7 @@ def run_demo(
 ) -> dict:
     """Run the pipeline on one object; print and return its figures."""
     from jaxgrasp.atomic import write_json
+    from jaxgrasp.data.shards import object_view
     from jaxgrasp.grasp.grasp_json import format_table, to_json
     from jaxgrasp.models.metrics import cloud_metrics
     from jaxgrasp.viz.clouds import plot_partial_view
@@ -85,7 +74,7 @@ def run_demo(
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
     timer = _Timer()
-    view = timer("partial view", _view, object_name, seed)
+    view = timer("partial view", object_view, object_name, seed)
     partial = np.asarray(view.partial_world, np.float32)
     gt = np.asarray(view.complete_world)
     cam = np.asarray(view.T_world_cam)[:3, 3]

@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,8 +30,14 @@ NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "explore.ipynb"
 TEST_PARAMETERS: dict = {}
 CELL_TIMEOUT_S = 900  # generous: the first cells compile the completion network
 REQUIRED_PARAMETERS = ("OBJECT", "SEED", "PRESET", "CHECKPOINT", "NUM_PASSES")
-# Paths of a particular machine must not be committed (outputs are cleared anyway).
-MACHINE_PATH = re.compile(r"(/work/|/home/|/tmp/|/Users/|/root/|/mnt/|[A-Za-z]:\\\\)")
+# Paths of a particular machine must not be committed (outputs are cleared anyway): this
+# checkout's parent folder, the home and temporary folders of the machine running the test,
+# and any user folder of the usual systems.
+_HERE = {str(NOTEBOOK.parents[2]), str(Path.home()), tempfile.gettempdir()}
+MACHINE_PATH = re.compile("|".join(
+    [re.escape(p.rstrip("/") + "/") for p in sorted(_HERE) if p.strip("/")]
+    + [r"/home/[^/\s\"]+/", r"/Users/[^/\s\"]+/", "/root/", "/tmp/", "/mnt/", r"[A-Za-z]:\\\\"]
+))  # fmt: skip
 PROBE_TAG = "NOTEBOOK_PROBE "
 # The last cell the test appends: what the notebook computed, as one JSON line.
 PROBE = r"""

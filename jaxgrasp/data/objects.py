@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import trimesh
 
 from jaxgrasp.data import ycb
-from jaxgrasp.errors import InputError
+from jaxgrasp.errors import MAX_EXTENT_M, InputError
 
 SOURCES = ("file", "builtin", "procedural", "ycb")
 PROCEDURAL_PREFIX = "proc_"
@@ -104,12 +106,6 @@ def load_mesh_file(path: str | os.PathLike) -> trimesh.Trimesh:
     """Your own mesh (a fresh copy), checked: parseable, not degenerate, and in meters
     (extent between MIN_MESH_EXTENT_M and errors.MAX_EXTENT_M, else InputError naming the
     likely unit). Its frame is kept."""
-    from pathlib import Path
-
-    import numpy as np
-
-    from jaxgrasp.errors import MAX_EXTENT_M
-
     path = Path(path)
     if not path.is_file():
         raise InputError(f"mesh file {path} not found")
@@ -131,8 +127,6 @@ def load_mesh_file(path: str | os.PathLike) -> trimesh.Trimesh:
 
 def mesh_files(folder: str | os.PathLike) -> list[str]:
     """The mesh files (MESH_SUFFIXES) directly inside `folder`, sorted by name."""
-    from pathlib import Path
-
     root = Path(folder)
     if not root.is_dir():
         raise InputError(f"mesh folder {root} not found")

@@ -112,6 +112,18 @@ def split_for(name: str) -> str:
     raise InputError(f"object {name!r} is in no split")
 
 
+def object_view(name: str, seed: int = 0, index: int = 0):
+    """View `index` of object `name` with `DatasetConfig(seed=seed)` (`draw_view`, redrawn up
+    to max_attempts times); InputError when none is usable or the object is unknown."""
+    from jaxgrasp.data.objects import load_object
+
+    cfg = DatasetConfig(seed=seed)
+    view = draw_view(name, load_object(name), index, cfg)
+    if view is None:
+        raise InputError(f"{name}: no usable view in {cfg.max_attempts} attempts")
+    return view
+
+
 def draw_view(name: str, mesh, index: int, cfg: DatasetConfig, rejected: Counter | None = None):
     """View `index` of an object, redrawn up to cfg.max_attempts times when rejected.
 

@@ -309,7 +309,7 @@ def _pad_cloud(pts, std, samples):
     pad = lambda a, axis: np.concatenate(
         [a, np.repeat(np.take(a, [0], axis=axis), size - n, axis=axis)], axis=axis)  # fmt: skip
     pts = pad(np.asarray(pts, np.float32), 0)
-    std = None if std is None else np.concatenate([std, np.zeros(size - n, std.dtype)])
+    std = None if std is None else pad(std, 0)
     samples = None if samples is None else pad(np.asarray(samples), 1)
     return pts, std, samples, mask
 

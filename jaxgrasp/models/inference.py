@@ -275,9 +275,9 @@ def complete(
     graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
     key = _as_key(key)
     R = None if up is None else up_rotation(up)
-    if R is not None:
-        partial = check_cloud(partial, "partial", min_points=MIN_POINTS) @ R.T
     padded, mask = prepare_partial(partial, cfg.num_input, seed=_key_seed(key))
+    if R is not None:  # the network's z-up frame (padding rows stay 0)
+        padded = padded @ R.T
     result = _complete(graphdef, params, padded, mask, key, int(num_samples), bool(dropout),
                        bool(return_samples), std_kind)  # fmt: skip
     return result if R is None else _rotated_back(result, jnp.asarray(R))

@@ -256,13 +256,6 @@ class GraspFrames:
     qpos: np.ndarray
 
 
-def _start_state(scene, q_arm: np.ndarray, obj_qpos: np.ndarray) -> np.ndarray:
-    q = scene.model.qpos0.copy()
-    q[scene.arm_qpos] = q_arm
-    q[scene.obj_qpos : scene.obj_qpos + 7] = obj_qpos
-    return q
-
-
 def phase_steps(scene) -> dict[str, int]:
     """Step of each of PHASE_FRAMES: 0, then the end of the approach, close, lift and hold."""
     from jaxgrasp.sim.phases import schedule
@@ -293,6 +286,7 @@ def grasp_frames(
     from jaxgrasp.sim import engines
     from jaxgrasp.sim.arm import plan_grasps
     from jaxgrasp.sim.phases import grasp_controls, schedule
+    from jaxgrasp.sim.trials import _qpos
 
     total = schedule(scene).total
     named = phase_steps(scene)
@@ -316,7 +310,7 @@ def grasp_frames(
             f"grasp not reachable: IK error {plan.error_pos[0] * 1e3:.1f} mm, "
             f"{np.degrees(plan.error_rot[0]):.1f} deg"
         )
-    q0 = _start_state(scene, plan.q_pre[0], obj7)
+    q0 = _qpos(scene, plan.q_pre[:1], obj7[None])[0]
     record = sorted({int(s) for s in want if s > 0} | {total})
     out = engines.rollout(
         scene, q0[None], np.zeros((1, scene.model.nv)), grasp_controls(scene, plan), record, "c"

@@ -86,6 +86,17 @@ def plot_partial_view(
     return _save_and_close(plt, fig, path)
 
 
+STD_PERCENTILE = 98.0  # the colour scale's top: this percentile of the predicted points' std
+
+
+def std_vmax(std, is_input=None, percentile: float = STD_PERCENTILE) -> float:
+    """The colour-scale top (mm) of a std cloud (m): `percentile` of the predicted points
+    (those not `is_input`; all when None); 1.0 when there are none."""
+    s = np.asarray(std, np.float64)
+    pred = s if is_input is None else s[~np.asarray(is_input, bool)]
+    return float(np.percentile(pred, percentile)) * 1e3 if pred.size else 1.0
+
+
 def plot_uncertainty(
     points: np.ndarray,
     std: np.ndarray,
@@ -98,7 +109,7 @@ def plot_uncertainty(
     from the camera's side and from the far side, as in the paper's figures."""
     plt = _figure_module()
     fig, panels = _two_sides(plt, (11, 4.8), points, camera_position, title)
-    vmax = float(np.percentile(std[~is_input], 98)) * 1e3 if (~is_input).any() else 1.0
+    vmax = std_vmax(std, is_input)
     for ax, _ in panels:
         sc = ax.scatter(*points.T, s=0.6, c=std * 1e3, cmap="coolwarm", vmin=0.0, vmax=vmax)
     fig.colorbar(sc, ax=fig.axes, shrink=0.7, label="MC dropout std [mm]")

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.viz.clouds import _equal_axes
+from jaxgrasp.viz.clouds import _equal_axes, std_vmax
 from jaxgrasp.viz.grasps import gripper_lines
 
 BACKENDS = ("auto", "plotly", "matplotlib")
@@ -26,7 +26,6 @@ M_TO_MM = 1e3
 PALM_BACK = 0.04
 # Colour of a std cloud saturates at this percentile of the predicted points' std, as
 # viz.clouds.plot_uncertainty does: a few outliers would wash out the rest.
-STD_PERCENTILE = 98.0
 
 
 def plotly_available() -> bool:
@@ -321,13 +320,6 @@ def cloud_figure(points, values=None, *, title: str = "", eye=None, backend: str
     fig = empty_figure(1, (), title, backend)
     add_cloud(fig, points, values, **kw)
     return finish(fig, [points], eye)
-
-
-def std_vmax(std, is_input=None, percentile: float = STD_PERCENTILE) -> float:
-    """The colour-scale top (mm) of a std cloud (m): `percentile` of the predicted points."""
-    s = np.asarray(std, np.float64)
-    pred = s if is_input is None else s[~np.asarray(is_input, bool)]
-    return float(np.percentile(pred, percentile)) * M_TO_MM if pred.size else 1.0
 
 
 def grasps_figure(

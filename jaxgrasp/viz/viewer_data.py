@@ -9,8 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import zipfile
-import zlib
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -66,11 +64,7 @@ def read_completion(path: str | os.PathLike) -> dict:
     """`check_completion` of a completion .npz; InputError for a missing or corrupt file."""
     from jaxgrasp.completion_io import load_completion
 
-    try:
-        data = load_completion(path)
-    except (zipfile.BadZipFile, EOFError, zlib.error, KeyError) as e:
-        raise InputError(f"{path}: not a readable .npz ({e})") from None
-    return check_completion(data, str(path))
+    return check_completion(load_completion(path), str(path))
 
 
 def check_completion(data: dict, source: str = "completion") -> dict:
@@ -125,18 +119,15 @@ def object_completion(
     import jax
 
     from jaxgrasp.completion_io import completion_arrays
-    from jaxgrasp.data.objects import load_object
-    from jaxgrasp.data.shards import DatasetConfig, draw_view
+    from jaxgrasp.data.objects import object_spec
+    from jaxgrasp.data.shards import object_view
     from jaxgrasp.models import complete, default_checkpoint_dir, load_checkpoint
 
     if not isinstance(passes, int) or passes < 1:
         raise InputError(f"MC passes: expected a positive integer, got {passes!r}")
-    mesh = load_object(name)  # an unknown name fails before the checkpoint loads
+    object_spec(name)  # an unknown name fails before the checkpoint loads
     model, _, info = load_checkpoint(Path(checkpoint) if checkpoint else default_checkpoint_dir())
-    cfg = DatasetConfig(seed=seed)
-    view = draw_view(name, mesh, 0, cfg)
-    if view is None:
-        raise InputError(f"{name}: no usable view in {cfg.max_attempts} attempts")
+    view = object_view(name, seed)
     partial = np.asarray(view.partial_world, np.float32)
     result = complete(model, partial, jax.random.key(seed), num_samples=passes,
                       return_samples=True)  # fmt: skip
