@@ -395,3 +395,20 @@ def test_chamfer_and_normals_vmap(clouds):
     normals, _, _ = jax.vmap(lambda p: ops.estimate_normals(p, 16, viewpoint=jnp.ones(3)))(planes)
     np.testing.assert_allclose(normals[0], np.broadcast_to([0, 0, 1], (SMALL, 3)), atol=1e-4)
     np.testing.assert_allclose(normals[1], np.broadcast_to([1, 0, 0], (SMALL, 3)), atol=1e-4)
+
+
+def test_accelerator_paths_agree_on_cpu(clouds):
+    """The forms picked on a GPU (direct distances, unrolled FPS) give the CPU's results."""
+    from jaxgrasp.ops.fps import GPU_UNROLL, _fps
+    from jaxgrasp.ops.knn import pairwise_sq_dists
+
+    a, b = clouds
+    direct = pairwise_sq_dists(jnp.asarray(a), jnp.asarray(b), method="direct")
+    np.testing.assert_allclose(direct, np_sq_dists(a, b), rtol=1e-5, atol=1e-7)
+    matmul = pairwise_sq_dists(jnp.asarray(a - OFFSET), jnp.asarray(b - OFFSET), "matmul")
+    np.testing.assert_allclose(matmul, np_sq_dists(a, b), rtol=1e-4, atol=1e-7)
+    with pytest.raises(InputError, match="method"):
+        pairwise_sq_dists(jnp.asarray(a), jnp.asarray(b), method="kd")
+    pts, mask = jnp.asarray(b), jnp.ones(LARGE, bool)
+    unrolled = _fps(pts, mask, 0, 128, unroll=GPU_UNROLL)
+    np.testing.assert_array_equal(unrolled, _fps(pts, mask, 0, 128, unroll=1))

@@ -15,9 +15,11 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from jaxgrasp.errors import InputError
 from jaxgrasp.ops.knn import check_points, is_concrete, resolve_mask
 
+GPU_UNROLL = 16  # FPS steps per loop iteration on accelerators (see _fps)
 
-@partial(jax.jit, static_argnames=("n",))
-def _fps(points, mask, start, n: int):
+
+@partial(jax.jit, static_argnames=("n", "unroll"))
+def _fps(points, mask, start, n: int, unroll: int | None = None):
     start = jnp.asarray(start, dtype=jnp.int32)
     start = jnp.where(mask[start], start, jnp.argmax(mask).astype(jnp.int32))
     # -inf for masked points: minimum() keeps them -inf, so argmax never picks them while a
@@ -31,7 +33,12 @@ def _fps(points, mask, start, n: int):
         nxt = jnp.argmax(dmin).astype(jnp.int32)
         return (dmin, nxt), nxt
 
-    _, rest = jax.lax.scan(step, (dmin, start), None, length=n - 1)
+    # On a GPU each loop iteration costs a kernel launch and a copy of the loop predicate to
+    # the host (~7.6 us, more than the step itself). 2048 -> 512 points on an H100: 3.9 ms,
+    # 1.6 ms unrolled 8 steps per iteration, 1.5 ms unrolled 32. A CPU gains nothing.
+    if unroll is None:
+        unroll = 1 if jax.default_backend() == "cpu" else GPU_UNROLL
+    _, rest = jax.lax.scan(step, (dmin, start), None, length=n - 1, unroll=unroll)
     return jnp.concatenate([start[None], rest])
 
 

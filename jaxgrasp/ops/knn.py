@@ -50,8 +50,24 @@ def masked_mean_point(points: Float[Array, "n 3"], mask: Bool[Array, " n"]) -> F
     return jnp.sum(points * w[:, None], axis=0) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def pairwise_sq_dists(a: Float[Array, "m 3"], b: Float[Array, "n 3"]) -> Float[Array, "m n"]:
-    """Squared Euclidean distances ||a_i - b_j||^2 (m, n), by the matmul identity, clamped at 0."""
+def pairwise_sq_dists(
+    a: Float[Array, "m 3"], b: Float[Array, "n 3"], method: str | None = None
+) -> Float[Array, "m n"]:
+    """Squared Euclidean distances ||a_i - b_j||^2 (m, n).
+
+    method "matmul": by the matmul identity, clamped at 0, the faster form on a CPU;
+    "direct": the sum of squared differences, which a GPU fuses into one elementwise kernel
+    (a matmul of inner size 3 at full float32 precision took 170 us for 2048 x 2048 points
+    on an H100; the direct form is exact and far cheaper there). None: "matmul" on a CPU
+    backend, "direct" elsewhere.
+    """
+    if method is None:
+        method = "matmul" if jax.default_backend() == "cpu" else "direct"
+    if method == "direct":
+        diff = a[:, None, :] - b[None, :, :]
+        return jnp.sum(diff * diff, axis=-1)
+    if method != "matmul":
+        raise InputError(f"pairwise_sq_dists: method must be matmul, direct or None: {method!r}")
     ab = jnp.matmul(a, b.T, precision=jax.lax.Precision.HIGHEST)
     aa = jnp.sum(a * a, axis=-1)
     bb = jnp.sum(b * b, axis=-1)
