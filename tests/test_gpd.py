@@ -47,7 +47,7 @@ PAD_POINTS, PAD_SHADOW = 5376, 25600
 # Measured float32 differences of scene 1 (see the module docstring), with a little slack.
 MAX_F32_DIFF_SCENE1 = 620
 
-_image = jax.jit(grasp_image, static_argnames=("geom",))
+_image = jax.jit(grasp_image, static_argnames=("geom", "order", "shadow_mean"))
 _features = nnx.jit(lambda model, x: model.features(x))
 _logits = nnx.jit(lambda model, x: model(x))
 
@@ -91,8 +91,9 @@ def _scene_args(vectors, k, dtype, shadow=None):
     return pts, nrm, mask, sh, sh_mask, rot, sample, bottom, center
 
 
-def _render(vectors, k, dtype, shadow=None):
-    return np.asarray(_image(*_scene_args(vectors, k, dtype, shadow)))
+def _render(vectors, k, dtype, shadow=None, shadow_mean="running"):
+    args = _scene_args(vectors, k, dtype, shadow)
+    return np.asarray(_image(*args, shadow_mean=shadow_mean))
 
 
 def test_shadow_helper_reproduces_gpd_voxels(vectors):
@@ -136,6 +137,20 @@ def test_images_float32_geometry(vectors):
     d13 = diff[diff[:, 2] == 13]
     assert len(d13) > 0 and set(d13[:, 1]) <= {38, 39, 40, 41, 59}
     assert (image == ref).mean() > 0.98
+
+
+def test_shadow_sum_mean_differs_only_by_rounding(vectors):
+    """The default shadow mean (sum / count) changes only shadow values, each by at most 1."""
+    for k in range(2):
+        running, summed = _render(vectors, k, np.float32), _render(vectors, k, np.float32,
+                                                                   shadow_mean="sum")  # fmt: skip
+        shadow_channels = [4, 9, 14]
+        other = np.setdiff1d(np.arange(15), shadow_channels)
+        np.testing.assert_array_equal(summed[..., other], running[..., other])
+        d = np.abs(summed.astype(int) - running.astype(int))
+        assert d.max() <= 1 and (d > 0).mean() < 1e-3, (d.max(), (d > 0).sum())
+    with pytest.raises(InputError, match="shadow_mean"):
+        _image(*_scene_args(vectors, 0, np.float32), shadow_mean="median")
 
 
 def test_vmap_equals_single_and_empty_crop(vectors, monkeypatch):

@@ -6,7 +6,8 @@ image volume in front of the hand and mapped to unit coordinates (u0 approach, u
 u2 hand axis). Each of three projections (rows, cols, depth) = (u0, u1, u2), (u2, u1, u0),
 (u2, u0, u1) gives 5 channels: |n'x|, |n'y|, |n'z| (GPD's running update
 v <- v + (|n'| - v) / ||v||, not a mean), 1 - the running mean depth of the points, and
-max - the running mean depth of the shadow points; then per group (normals, depth, shadow)
+max - the mean depth of the shadow points (GPD's running mean, or by default the sum over
+the count: `_shadow_means` says why); then per group (normals, depth, shadow)
 a 3x3 dilation, a joint min-max normalisation, x255, rounding and saturation to uint8.
 
 GPD accumulates per pixel in float32 (cv::Mat / float arrays) but does the geometry and the
@@ -198,16 +199,15 @@ def _segment_scan(step, vals, seg, init):
     return jnp.where(hit, final, init)
 
 
-def _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, num_pixels: int, real, order: str):
-    """Per-pixel sequential accumulations of all projections (GPD's createNormalsImage,
-    createDepthImage and createShadowImage loops).
+def _accumulate(abs_n, dep_p, seg_p, real, order: str):
+    """Per-pixel sequential accumulations of the points of all projections (GPD's
+    createNormalsImage and createDepthImage loops).
 
-    abs_n (P, 3) float32, dep_p (3, P) and dep_s (3, S) depths in `real`; seg_* from
-    `_segments` per projection, stacked. Returns normals (3, NPIX, 3), depth means (3, NPIX)
-    and shadow means (3, NPIX), all float32.
+    abs_n (P, 3) float32, dep_p (3, P) depths in `real`; seg_p from `_segments` per
+    projection, stacked. Returns normals (3, NPIX, 3) and depth means (3, NPIX), float32.
     """
     take = jax.vmap(lambda v, i: v[i])
-    order_p, order_s = seg_p[0], seg_s[0]
+    order_p, num_pixels = seg_p[0], seg_p[2].shape[1]
     # |n'| (exact in `real`) and depth side by side, in each projection's pixel order.
     per_proj_n = jnp.broadcast_to(abs_n.astype(real), (NUM_PROJECTIONS, *abs_n.shape))
     vals_p = jnp.concatenate([take(per_proj_n, order_p), take(dep_p, order_p)[..., None]], -1)
@@ -217,14 +217,43 @@ def _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, num_pixels: int, real, order:
         dep = _running_mean_step(state[..., 3], value[..., 3], k, real)
         return jnp.concatenate([nrm, dep[..., None]], axis=-1)
 
-    def shadow_step(state, value, k):
-        return _running_mean_step(state, value, k, real)
-
     scan = _segment_scan if order == "points" else _per_pixel_scan
-    zeros = jnp.zeros((NUM_PROJECTIONS, num_pixels), jnp.float32)
-    pts = scan(point_step, vals_p, seg_p, jnp.zeros((*zeros.shape, 4), jnp.float32))
-    savg = scan(shadow_step, take(dep_s, order_s), seg_s, zeros)
-    return pts[..., :3], pts[..., 3], savg
+    init = jnp.zeros((NUM_PROJECTIONS, num_pixels, 4), jnp.float32)
+    pts = scan(point_step, vals_p, seg_p, init)
+    return pts[..., :3], pts[..., 3]
+
+
+SHADOW_MEANS = ("sum", "running")
+
+
+def _shadow_means(u, inside, size: int, real, shadow_mean: str, order: str):
+    """Mean shadow depth per pixel (3, NPIX) float32 and the pixel counts (3, NPIX).
+
+    "running": GPD's createShadowImage loop, avg += (d - avg) / count per point in its order
+    (float64 arithmetic, float32 storage), evaluated like the points' loops. "sum": the sum
+    of the pixel's depths over its count, one scatter-add and no sort. The two differ by
+    float32 rounding (~1e-7 relative), which moves a uint8 shadow value by 1 only where it
+    lies that close to a rounding edge; GPD's own shadow points carry a fresh random jitter
+    in every run (`gpd_shadow`), far larger than that; on GPD's two test scenes the images
+    are the same bits either way. Single views have thousands of shadow points per hand
+    (a mug view: 1000 on average, 6700 at most), so "sum" is the default: the images of
+    that view's 2048 hands took 1.9 s instead of 2.9 s on a 2-core CPU.
+    """
+    dep, flat = _projected(u, inside, size, real)
+    npix = size * size
+    if shadow_mean == "running":
+        seg = tuple(jnp.stack(parts) for parts in zip(*(_segments(f, npix) for f in flat),
+                                                       strict=True))  # fmt: skip
+        take = jax.vmap(lambda v, i: v[i])
+        step = lambda state, value, k: _running_mean_step(state, value, k, real)
+        scan = _segment_scan if order == "points" else _per_pixel_scan
+        zeros = jnp.zeros((NUM_PROJECTIONS, npix), jnp.float32)
+        return scan(step, take(dep, seg[0]), seg, zeros), seg[2]
+    scatter = jax.vmap(lambda f, v: jnp.zeros((npix + 1,), v.dtype).at[f].add(v)[:npix])
+    counts = scatter(flat, jnp.ones_like(flat))
+    sums = scatter(flat, dep)
+    mean = sums / jnp.maximum(counts, 1).astype(real)
+    return jnp.where(counts > 0, mean, 0).astype(jnp.float32), counts
 
 
 def _dilate_normalise_u8(img: Float[Array, "h w c"], real) -> UInt8[Array, "h w c"]:
@@ -253,6 +282,7 @@ def grasp_image(
     center: Float[ArrayLike, ""],
     geom: ImageGeometry = ImageGeometry(),
     order: str | None = None,
+    shadow_mean: str = "sum",
 ) -> UInt8[Array, "size size 15"]:
     """GPD's 15-channel grasp image of one grasp (Image15ChannelsStrategy::createImage).
 
@@ -267,20 +297,25 @@ def grasp_image(
     bit: "pixels" (every pixel in parallel, one step per point of the fullest pixel: for
     GPUs), "points" (one sequential pass over the points in pixel order: for CPUs); None
     picks by the default backend.
+    shadow_mean: "sum" (default) or "running" (GPD's loop; bit for bit under x64): how the
+    shadow channel's per-pixel mean depth is computed (see `_shadow_means`).
     """
     order = _order(order)
+    if shadow_mean not in SHADOW_MEANS:
+        raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
     points, rot = jnp.asarray(points), jnp.asarray(rot)
     _check_shapes(points, normals, mask, shadow, shadow_mask, rot, sample)
     real = jnp.promote_types(jnp.promote_types(points.dtype, rot.dtype), jnp.float32)
     size, sample = geom.image_size, jnp.asarray(sample)
     hand = (rot, sample, bottom, center)
     dep_p, seg_p = _streams(*_cropped_unit(points, mask, *hand, geom, real), size, real)
-    dep_s, seg_s = _streams(*_cropped_unit(shadow, shadow_mask, *hand, geom, real), size, real)
+    savg, count_s = _shadow_means(*_cropped_unit(shadow, shadow_mask, *hand, geom, real), size,
+                                  real, shadow_mean, order)  # fmt: skip
     n_hand = _hand_frame(jnp.asarray(normals), rot, jnp.zeros((3,), real), real)
     abs_n = jnp.abs(n_hand).astype(jnp.float32)
-    nrm, davg, savg = _accumulate(abs_n, dep_p, seg_p, dep_s, seg_s, size * size, real, order)
+    nrm, davg = _accumulate(abs_n, dep_p, seg_p, real, order)
 
-    hit_p, hit_s = seg_p[2] > 0, seg_s[2] > 0
+    hit_p, hit_s = seg_p[2] > 0, count_s > 0
     depth = jnp.where(hit_p, (1.0 - davg.astype(real)).astype(jnp.float32), 0.0)
     smax = jnp.max(jnp.where(hit_s, savg, -jnp.inf), axis=1, keepdims=True)
     shade = jnp.where(hit_s, smax - savg, 0.0)
@@ -308,10 +343,16 @@ def _cropped_unit(points, mask, rot, sample, bottom, center, geom, real):
     return _unit_coords(p, jnp.asarray(mask, bool), bottom, center, geom, real)
 
 
+def _projected(u, inside, size: int, real):
+    """Depth (3, P) and flat pixel index (3, P) of the points in the 3 projections."""
+    flat = jnp.stack([_pixel_index(u, inside, ax, size, real) for ax in PROJECTIONS])
+    dep = jnp.stack([u[:, ax[2]] for ax in PROJECTIONS])
+    return dep, flat
+
+
 def _streams(u, inside, size: int, real):
     """Depth (3, P) and pixel segments (order, starts, counts) of the 3 projections."""
-    flat = [_pixel_index(u, inside, ax, size, real) for ax in PROJECTIONS]
-    dep = jnp.stack([u[:, ax[2]] for ax in PROJECTIONS])
+    dep, flat = _projected(u, inside, size, real)
     # One 1-D sort per projection: XLA:CPU sorts a batch of rows several times slower.
     segs = [_segments(f, size * size) for f in flat]
     return dep, tuple(jnp.stack(parts) for parts in zip(*segs, strict=True))
@@ -372,7 +413,10 @@ def volume_counts(
     return jax.lax.map(one, hands, batch_size=batch_size)
 
 
-@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "max_shadow", "order"))
+@partial(
+    jax.jit,
+    static_argnames=("geom", "batch_size", "max_points", "max_shadow", "order", "shadow_mean"),
+)
 def grasp_images(
     points: Float[ArrayLike, "p 3"],
     normals: Float[ArrayLike, "p 3"],
@@ -388,6 +432,7 @@ def grasp_images(
     max_points: int | None = None,
     max_shadow: int | None = None,
     order: str | None = None,
+    shadow_mean: str = "sum",
 ) -> UInt8[Array, "g size size 15"]:
     """`grasp_image` for G grasps sharing one neighbourhood and shadow (GPD's HandSet).
 
@@ -397,7 +442,7 @@ def grasp_images(
     inside its image volume, in their order, padded to this many: the same images when no
     grasp has more inside (`volume_counts`), and the sorts and gathers then run over the
     volume's few hundred points, not the whole cloud. None: every point, as given.
-    order: see `grasp_image` (same images either way).
+    order, shadow_mean: see `grasp_image` (order: same images either way).
     """
     order = _order(order)
     rots = jnp.asarray(rots)
@@ -414,7 +459,7 @@ def grasp_images(
             pts, nrm, m = _compact(pts, nrm, m, hand, geom, real, max_points)
         if max_shadow is not None:
             sh, _, shm = _compact(sh, None, shm, hand, geom, real, max_shadow)
-        return grasp_image(pts, nrm, m, sh, shm, *hand, geom, order)
+        return grasp_image(pts, nrm, m, sh, shm, *hand, geom, order, shadow_mean)
 
     hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
     return jax.lax.map(one, hands, batch_size=batch_size)
@@ -435,7 +480,7 @@ MIN_GROUP = 64  # ... each of at least this many hands (fewer hands: one group)
 
 def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
                 geom: ImageGeometry = ImageGeometry(), batch_size: int | None = 32,
-                order: str | None = None,
+                order: str | None = None, shadow_mean: str = "sum",
                 groups: int = HAND_GROUPS) -> UInt8[Array, "g size size 15"]:  # fmt: skip
     """`grasp_images`, each image built from the points inside its hand's volume only.
 
@@ -457,7 +502,7 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
             points, normals, mask, shadow, shadow_mask, *sub, geom=geom, batch_size=batch_size,
             max_points=min(_round_up(n_pts[ids].max(initial=0)), np.shape(points)[0]),
             max_shadow=min(_round_up(n_sh[ids].max(initial=0)), np.shape(shadow)[0]),
-            order=order,
+            order=order, shadow_mean=shadow_mean,
         ))  # fmt: skip
     if k == 1:
         return parts[0]
