@@ -3,6 +3,8 @@
   python bench/mc_dropout.py --presets paper small --dtypes float32 bfloat16 --passes 60
 
 Each (preset, dtype) runs in its own process so that its peak device memory is its own.
+--breakdown also times the encoder (FPS, grouping, DGCNN: once per cloud) and the vmapped
+decoder passes alone, each in its own jitted call.
 Prints a markdown table: compile time apart, the median of --repeats timed calls
 (block_until_ready), the ratio sequential / vmapped, and the peak memory.
 Random weights: the arithmetic is the same as a trained network's.
@@ -19,7 +21,7 @@ import time
 from functools import partial
 
 
-def _one(preset: str, dtype: str, passes: int, repeats: int) -> dict:
+def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = False) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -77,8 +79,17 @@ def _one(preset: str, dtype: str, passes: int, repeats: int) -> dict:
     jax.block_until_ready(complete((graphdef, params), raw, 0, passes).std)
     compile_c = time.perf_counter() - t
     run_c = timed(lambda: complete((graphdef, params), raw, 0, passes).std, repeats)
+    parts = {}
+    if breakdown:  # the vmapped call's two halves, each jitted alone
+        enc = jax.jit(lambda p, x: encode_apply(graphdef, p, x))
+        dec = jax.jit(lambda p, s, k: mc_decode(graphdef, p, s, k)[1])
+        state = enc(params, pts)
+        jax.block_until_ready(dec(params, state, keys))  # compile both first
+        parts["encode_ms"] = timed(lambda: enc(params, pts), repeats) * 1e3
+        parts["decode_ms"] = timed(lambda: dec(params, state, keys), repeats) * 1e3
     stats = jax.devices()[0].memory_stats() or {}
     return {
+        **parts,
         "preset": preset,
         "dtype": dtype,
         "params_M": count_params(cfg) / 1e6,
@@ -100,10 +111,12 @@ def main() -> None:
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     p.add_argument("--passes", type=int, default=60)
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--breakdown", action="store_true",
+                   help="also time the encoder and the vmapped decoder passes alone")  # fmt: skip
     p.add_argument("--one", nargs=2, metavar=("PRESET", "DTYPE"), help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.one:
-        print(json.dumps(_one(a.one[0], a.one[1], a.passes, a.repeats)))
+        print(json.dumps(_one(a.one[0], a.one[1], a.passes, a.repeats, a.breakdown)))
         return
     print(f"{a.passes} passes, median of {a.repeats} calls")
     print("| preset | dtype | device | params (M) | compile (s) | vmapped (ms) | sequential (ms) "
@@ -113,7 +126,7 @@ def main() -> None:
     for preset in a.presets:
         for dtype in a.dtypes:
             cmd = [sys.executable, __file__, "--one", preset, dtype, "--passes", str(a.passes),
-                   "--repeats", str(a.repeats)]  # fmt: skip
+                   "--repeats", str(a.repeats)] + ["--breakdown"] * a.breakdown  # fmt: skip
             out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
             if out.returncode:
                 print(out.stderr[-3000:], file=sys.stderr)
@@ -124,6 +137,9 @@ def main() -> None:
                   f"| {r['compile_vmapped_s']:.1f} | {r['vmapped_ms']:.2f} "
                   f"| {r['sequential_ms']:.1f} | {r['sequential_ms'] / r['vmapped_ms']:.1f}x "
                   f"| {r['complete_ms']:.2f} | {r['peak_MiB']:.0f} |", flush=True)  # fmt: skip
+            if "encode_ms" in r:
+                print(f"|   breakdown: encoder {r['encode_ms']:.2f} ms, {a.passes} decoder passes "
+                      f"{r['decode_ms']:.2f} ms |", flush=True)  # fmt: skip
     sys.exit(1 if failed else 0)
 
 
