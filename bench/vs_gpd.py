@@ -20,7 +20,7 @@ against `gripper.GPD_2F85_REFERENCE`) and the same number of samples:
   candidates     `grasp_candidates` with GPD's search parameters, GPD's aperture filter and no
                  antipodal filter (as GPD's detector), `--samples` random samples.
   images         GPD's 15-channel images (`gpd_image.hand_images`) of the valid candidates,
-                 padded as the pipeline does (`pipeline.bucket`), plus the shadow points
+                 padded as the pipeline does (`pipeline.candidate_bucket`), plus the shadow points
                  (`gpd_shadow` from the camera; none for full clouds: the pipeline's rule for
                  all-round clouds). GPD: its descriptor extraction.
   classification `gpd_net.gpd_score` (the LeNet; shipped dense weights, GPD's convolutions).
@@ -84,7 +84,7 @@ from jaxgrasp.grasp.candidates import (
 from jaxgrasp.grasp.gpd_image import gpd_shadow, hand_images
 from jaxgrasp.grasp.gpd_net import GPD_ROOT_ENV, gpd_score
 from jaxgrasp.grasp.gripper import GPD_2F85_REFERENCE, ROBOTIQ_2F85, HandGeometry
-from jaxgrasp.grasp.pipeline import bucket, load_scorer
+from jaxgrasp.grasp.pipeline import candidate_bucket, load_scorer
 
 VOXEL_M = 0.003  # GPD's voxel_size (GraspDetector default, reference runs)
 GPD_NORMALS_RADIUS_M = 0.03  # GPD's normals_radius (GraspDetector default)
@@ -187,7 +187,7 @@ def radius_normals(points, camera, full: bool, radius: float = GPD_NORMALS_RADIU
 
 
 def _padded(idx: np.ndarray) -> np.ndarray:
-    size = bucket(len(idx))
+    size = candidate_bucket(len(idx))
     return np.concatenate([idx, np.full(size - len(idx), idx[0])]).astype(np.int32)
 
 

@@ -314,3 +314,16 @@ def test_support_plane_removes_hands_that_reach_below_the_table(box, results):
         assert (world @ n + d).min() >= -1e-5
     with pytest.raises(P.InputError, match="support_plane"):
         P.detect_grasps(pts, std, support_plane=(0, 0, 0, 1))
+
+
+def test_candidate_bucket_pads_little_on_cpu():
+    """Scored candidates are padded to at most 19% more (+ one step of 16) on a CPU."""
+    import jax
+
+    from jaxgrasp.grasp.pipeline import candidate_bucket
+
+    assert jax.default_backend() == "cpu"
+    sizes = [candidate_bucket(n) for n in range(1, 5000)]
+    for n, size in zip(range(1, 5000), sizes, strict=True):
+        assert n <= size <= 1.19 * n + 16 and size % 16 == 0
+    assert len(set(sizes)) <= 4 * 13  # a few compiled sizes per octave

@@ -465,7 +465,7 @@ def grasp_images(
     return jax.lax.map(one, hands, batch_size=batch_size)
 
 
-def _round_up(n: int, step: int = 64, minimum: int = 256) -> int:
+def quarter_octave(n: int, step: int = 64, minimum: int = 256) -> int:
     """n rounded up to a quarter-octave size (2^(k/4), then to a multiple of `step`), at
     least `minimum`: at most 19% padding, and a few compiled sizes per octave, so that
     clouds and hands of any size reuse a handful of compiled programs."""
@@ -486,7 +486,7 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
 
     `volume_counts` gives the points (and shadow points) each hand's volume holds. Hands are
     sorted by that count and cut into `groups` equal groups (when each has MIN_GROUP hands);
-    each group's rows are compacted to its own largest count, rounded up by `_round_up` (a
+    each group's rows are compacted to its own largest count, rounded up by `quarter_octave` (a
     few compiled sizes per octave). The counts vary about 2x between hands, so a hand with
     few points no longer pays for the fullest one. Same images as `grasp_images` over every
     point, in the hands' order; one host sync for the counts.
@@ -500,8 +500,8 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
         sub = hands if k == 1 else tuple(h[ids] for h in hands)
         parts.append(grasp_images(
             points, normals, mask, shadow, shadow_mask, *sub, geom=geom, batch_size=batch_size,
-            max_points=min(_round_up(n_pts[ids].max(initial=0)), np.shape(points)[0]),
-            max_shadow=min(_round_up(n_sh[ids].max(initial=0)), np.shape(shadow)[0]),
+            max_points=min(quarter_octave(n_pts[ids].max(initial=0)), np.shape(points)[0]),
+            max_shadow=min(quarter_octave(n_sh[ids].max(initial=0)), np.shape(shadow)[0]),
             order=order, shadow_mean=shadow_mean,
         ))  # fmt: skip
     if k == 1:

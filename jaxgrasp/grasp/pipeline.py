@@ -202,15 +202,27 @@ def _load_pointnet(path: Path):
 
 def bucket(n: int) -> int:
     """The padded size for n items: the next power of two, at least _MIN_BUCKET, and above
-    _BUCKET_STEP the next multiple of it (few compiled sizes, at most a 1.5x excess)."""
+    _BUCKET_STEP the next multiple of it (few compiled sizes, at most a 2x excess)."""
     if n > _BUCKET_STEP:
         return _BUCKET_STEP * -(-n // _BUCKET_STEP)
     return max(_MIN_BUCKET, 1 << max(n - 1, 0).bit_length())
 
 
+def candidate_bucket(n: int) -> int:
+    """The padded count of scored candidates. On a CPU, where each padded candidate costs
+    its full scoring time (a GPD image: ~1 ms), the quarter-octave size (at most 19% excess,
+    a few compiled sizes per octave); elsewhere `bucket(n)`, which compiles fewer sizes,
+    since a GPU's run time per candidate is small next to its compile time."""
+    from jaxgrasp.grasp.gpd_image import quarter_octave
+
+    if jax.default_backend() == "cpu":
+        return quarter_octave(n, step=_MIN_BUCKET, minimum=_MIN_BUCKET)
+    return bucket(n)
+
+
 def _padded(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """idx padded (repeating its first entry) to its bucket, and which slots are real."""
-    size = bucket(len(idx))
+    """idx padded (repeating its first entry) to `candidate_bucket`, and which slots are real."""
+    size = candidate_bucket(len(idx))
     out = np.full(size, idx[0], np.int32)
     out[: len(idx)] = idx
     return out, np.arange(size) < len(idx)
