@@ -33,10 +33,12 @@ REQUIRED_PARAMETERS = ("OBJECT", "SEED", "PRESET", "CHECKPOINT", "NUM_PASSES")
 # Paths of a particular machine must not be committed (outputs are cleared anyway): this
 # checkout's parent folder, the home and temporary folders of the machine running the test,
 # and any user folder of the usual systems.
+SYSTEM_FOLDERS = ("root", "tmp", "mnt")  # top-level folders: the superuser's home, scratch
 _HERE = {str(NOTEBOOK.parents[2]), str(Path.home()), tempfile.gettempdir()}
 MACHINE_PATH = re.compile("|".join(
     [re.escape(p.rstrip("/") + "/") for p in sorted(_HERE) if p.strip("/")]
-    + [r"/home/[^/\s\"]+/", r"/Users/[^/\s\"]+/", "/root/", "/tmp/", "/mnt/", r"[A-Za-z]:\\\\"]
+    + [r"/home/[^/\s\"]+/", r"/Users/[^/\s\"]+/", r"[A-Za-z]:\\\\"]
+    + [f"/{top}/" for top in SYSTEM_FOLDERS]
 ))  # fmt: skip
 PROBE_TAG = "NOTEBOOK_PROBE "
 # The last cell the test appends: what the notebook computed, as one JSON line.

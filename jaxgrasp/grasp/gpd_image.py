@@ -199,6 +199,11 @@ def _segment_scan(step, vals, seg, init):
     return jnp.where(hit, final, init)
 
 
+def _scan(order: str):
+    """The per-pixel evaluation of `order` ("points" or "pixels"; same bits either way)."""
+    return _segment_scan if order == "points" else _per_pixel_scan
+
+
 def _accumulate(abs_n, dep_p, seg_p, real, order: str):
     """Per-pixel sequential accumulations of the points of all projections (GPD's
     createNormalsImage and createDepthImage loops).
@@ -217,9 +222,8 @@ def _accumulate(abs_n, dep_p, seg_p, real, order: str):
         dep = _running_mean_step(state[..., 3], value[..., 3], k, real)
         return jnp.concatenate([nrm, dep[..., None]], axis=-1)
 
-    scan = _segment_scan if order == "points" else _per_pixel_scan
     init = jnp.zeros((NUM_PROJECTIONS, num_pixels, 4), jnp.float32)
-    pts = scan(point_step, vals_p, seg_p, init)
+    pts = _scan(order)(point_step, vals_p, seg_p, init)
     return pts[..., :3], pts[..., 3]
 
 
@@ -239,16 +243,14 @@ def _shadow_means(u, inside, size: int, real, shadow_mean: str, order: str):
     (a mug view: 1000 on average, 6700 at most), so "sum" is the default: the images of
     that view's 2048 hands took 1.9 s instead of 2.9 s on a 2-core CPU.
     """
-    dep, flat = _projected(u, inside, size, real)
     npix = size * size
     if shadow_mean == "running":
-        seg = tuple(jnp.stack(parts) for parts in zip(*(_segments(f, npix) for f in flat),
-                                                       strict=True))  # fmt: skip
+        dep, seg = _streams(u, inside, size, real)
         take = jax.vmap(lambda v, i: v[i])
         step = lambda state, value, k: _running_mean_step(state, value, k, real)
-        scan = _segment_scan if order == "points" else _per_pixel_scan
         zeros = jnp.zeros((NUM_PROJECTIONS, npix), jnp.float32)
-        return scan(step, take(dep, seg[0]), seg, zeros), seg[2]
+        return _scan(order)(step, take(dep, seg[0]), seg, zeros), seg[2]
+    dep, flat = _projected(u, inside, size, real)
     scatter = jax.vmap(lambda f, v: jnp.zeros((npix + 1,), v.dtype).at[f].add(v)[:npix])
     counts = scatter(flat, jnp.ones_like(flat))
     sums = scatter(flat, dep)

@@ -86,7 +86,9 @@ def plot_partial_view(
     return _save_and_close(plt, fig, path)
 
 
-STD_PERCENTILE = 98.0  # the colour scale's top: this percentile of the predicted points' std
+# The colour scale of a std cloud saturates at this percentile of the predicted points' std:
+# a few outliers would wash out the rest.
+STD_PERCENTILE = 98.0
 
 
 def std_vmax(std, is_input=None, percentile: float = STD_PERCENTILE) -> float:

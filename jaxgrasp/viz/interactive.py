@@ -24,8 +24,6 @@ BACKENDS = ("auto", "plotly", "matplotlib")
 M_TO_MM = 1e3
 # Stem drawn behind the palm of a gripper wireframe (m), as viz.grasps.plot_grasps draws it.
 PALM_BACK = 0.04
-# Colour of a std cloud saturates at this percentile of the predicted points' std, as
-# viz.clouds.plot_uncertainty does: a few outliers would wash out the rest.
 
 
 def plotly_available() -> bool:
