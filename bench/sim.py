@@ -57,7 +57,7 @@ def make_worlds(scene, n: int, placements: int, seed: int):
     """(qpos0 (n, nq), controls (n, T, nu), record) of n grasp executions."""
     from jaxgrasp.sim.arm import plan_grasps
     from jaxgrasp.sim.phases import PHASES, grasp_controls, schedule
-    from jaxgrasp.sim.trials import _qpos, random_placement, settle
+    from jaxgrasp.sim.trials import random_placement, scene_qpos, settle
 
     rng = np.random.default_rng(seed)
     k = min(n, placements)
@@ -68,7 +68,7 @@ def make_worlds(scene, n: int, placements: int, seed: int):
     plan = plan_grasps(scene, grasps)
     idx = np.resize(np.arange(len(obj7)), n)
     ctrl = grasp_controls(scene, plan)[idx]
-    qpos0 = _qpos(scene, plan.q_pre[idx], obj7[idx])
+    qpos0 = scene_qpos(scene, plan.q_pre[idx], obj7[idx])
     sch = schedule(scene)
     return qpos0, ctrl, [sch.ends[p] for p in PHASES], float(plan.reachable.mean())
 

@@ -130,7 +130,7 @@ def test_planner_skip_flags_out_of_reach_and_collisions(box, box_settled):
 
 def test_exploding_and_nan_states_are_invalid(box, box_settled, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the NaN warning to ./MUJOCO_LOG.TXT
-    q0 = trials._qpos(box, box.q_home[None].repeat(2, 0), box_settled.repeat(2, 0))
+    q0 = trials.scene_qpos(box, box.q_home[None].repeat(2, 0), box_settled.repeat(2, 0))
     q0[1, box.obj_qpos] = np.nan
     v0 = np.zeros((2, box.model.nv))
     v0[0, box.obj_dof + 2] = 200.0  # m/s: over SuccessRule.max_speed

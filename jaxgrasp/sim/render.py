@@ -286,7 +286,7 @@ def grasp_frames(
     from jaxgrasp.sim import engines
     from jaxgrasp.sim.arm import plan_grasps
     from jaxgrasp.sim.phases import grasp_controls, schedule
-    from jaxgrasp.sim.trials import _qpos
+    from jaxgrasp.sim.trials import scene_qpos
 
     total = schedule(scene).total
     named = phase_steps(scene)
@@ -310,7 +310,7 @@ def grasp_frames(
             f"grasp not reachable: IK error {plan.error_pos[0] * 1e3:.1f} mm, "
             f"{np.degrees(plan.error_rot[0]):.1f} deg"
         )
-    q0 = _qpos(scene, plan.q_pre[:1], obj7[None])[0]
+    q0 = scene_qpos(scene, plan.q_pre[:1], obj7[None])[0]
     record = sorted({int(s) for s in want if s > 0} | {total})
     out = engines.rollout(
         scene, q0[None], np.zeros((1, scene.model.nv)), grasp_controls(scene, plan), record, "c"

@@ -68,7 +68,9 @@ def random_placement(scene: Scene, rng: np.random.Generator) -> np.ndarray:
     return T
 
 
-def _qpos(scene: Scene, arm: np.ndarray, obj7: np.ndarray) -> np.ndarray:
+def scene_qpos(scene: Scene, arm: np.ndarray, obj7: np.ndarray) -> np.ndarray:
+    """Full qpos rows (B, nq): the model's qpos0 with the arm joints `arm` (B, 7) and the
+    object's free joint `obj7` (B, 7: position, wxyz quaternion); the rest at qpos0."""
     q = np.tile(scene.model.qpos0, (len(arm), 1))
     q[:, scene.arm_qpos] = arm
     q[:, scene.obj_qpos : scene.obj_qpos + 7] = obj7
@@ -82,7 +84,7 @@ def settle(scene: Scene, T_world_obj, impl: str = "c") -> tuple[np.ndarray, np.n
     """
     T = np.asarray(T_world_obj, np.float64).reshape(-1, 4, 4)
     q_view = initial_pose(scene)
-    qpos0 = _qpos(scene, np.tile(q_view, (len(T), 1)), object_qpos(T))
+    qpos0 = scene_qpos(scene, np.tile(q_view, (len(T), 1)), object_qpos(T))
     n = schedule_settle_steps(scene)
     ctrl = np.zeros((len(T), n, scene.model.nu))
     ctrl[:, :, scene.arm_act] = q_view
@@ -118,7 +120,9 @@ def feasible_grasps(scene: Scene, obj_qpos, grasps) -> tuple[np.ndarray, GraspPl
     if len(grasps) == 0:
         return np.zeros(0, bool), plan_grasps(scene, np.tile(np.eye(4), (1, 1, 1)))
     plan = plan_grasps(scene, grasps)
-    start = measure_states(scene, _qpos(scene, plan.q_pre, np.asarray(obj_qpos).reshape(-1, 7)))
+    start = measure_states(
+        scene, scene_qpos(scene, plan.q_pre, np.asarray(obj_qpos).reshape(-1, 7))
+    )
     ok = plan.reachable & ~(start.robot_table | start.robot_object)
     return ok, plan
 
@@ -152,7 +156,7 @@ def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
     t0 = time.perf_counter()
     plan = plan_grasps(scene, grasps.reshape(-1, 4, 4))
     t1 = time.perf_counter()
-    qpos0 = _qpos(scene, plan.q_pre, obj7)
+    qpos0 = scene_qpos(scene, plan.q_pre, obj7)
     start = measure_states(scene, qpos0)
     bad_start = np.zeros(B, bool) if settle_invalid is None else np.asarray(settle_invalid, bool)
     bad_start = np.repeat(bad_start, G)
@@ -165,7 +169,7 @@ def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
     qpos_ends = np.repeat(qpos0[:, None], len(PHASES), axis=1)
     invalid = np.zeros(B * G, bool)
     if len(rows):
-        start_q = _qpos(scene, run_plan.q_pre, obj7)[rows]  # padded rows start at rest too
+        start_q = scene_qpos(scene, run_plan.q_pre, obj7)[rows]  # padded rows start at rest too
         out = engines.rollout(scene, start_q, np.zeros((len(rows), scene.model.nv)), ctrl,
                               record, impl)  # fmt: skip
         qpos_ends[rows], invalid[rows] = out.qpos, out.invalid
