@@ -180,6 +180,20 @@ def test_surface_std_matches_a_kd_tree_and_bounds_the_point_std(model, partial_c
         complete(model, partial_cloud, 0, num_samples=2, std_kind="normal")
 
 
+def test_model_argument_checked(model, partial_cloud):
+    split = nnx.split(model)
+    a = complete(split, partial_cloud, 0, num_samples=2)
+    b = complete(model, partial_cloud, 0, num_samples=2)
+    np.testing.assert_array_equal(np.asarray(a.points), np.asarray(b.points))
+    # e.g. the (model, message) pair of sim.perception.load_completion passed as is
+    with pytest.raises(
+        InputError, match=r"CompletionNet or its nnx.split.*tuple of \(CompletionNet, str\)"
+    ):
+        complete((model, "completion: small"), partial_cloud, 0, num_samples=2)
+    with pytest.raises(InputError, match="got str"):
+        complete("checkpoints/completion_small", partial_cloud, 0, num_samples=2)
+
+
 def test_same_key_same_output_other_key_differs(model, partial_cloud, mc):
     again = complete(model, partial_cloud, jax.random.key(0), num_samples=T, return_samples=True)
     np.testing.assert_array_equal(again.samples, mc.samples)

@@ -221,7 +221,21 @@ def _resolve(model_or_params, num_samples, std_kind: str):
         graphdef, params = nnx.split(model_or_params)
         cfg = model_or_params.cfg
     else:
-        graphdef, params = model_or_params
+        pair = model_or_params
+        if not (
+            isinstance(pair, tuple | list)
+            and len(pair) == 2
+            and isinstance(pair[0], nnx.GraphDef)
+            and isinstance(pair[1], nnx.State)
+        ):
+            got = (
+                ", ".join(type(x).__name__ for x in pair) if isinstance(pair, tuple | list) else ""
+            )
+            raise InputError(
+                "the model must be a CompletionNet or its nnx.split (GraphDef, State); got "
+                f"{type(pair).__name__}" + (f" of ({got})" if got else "")
+            )  # fmt: skip
+        graphdef, params = pair
         cfg = nnx.merge(graphdef, params).cfg
     if std_kind not in STD_KINDS:
         raise InputError(f"std_kind must be one of {STD_KINDS}, got {std_kind!r}")
