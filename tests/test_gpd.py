@@ -153,7 +153,7 @@ def test_shadow_sum_mean_differs_only_by_rounding(vectors):
         _image(*_scene_args(vectors, 0, np.float32), shadow_mean="median")
 
 
-def test_vmap_equals_single_and_empty_crop(vectors, monkeypatch):
+def test_vmap_equals_single_and_empty_crop(vectors):
     pts, nrm, mask, sh, sh_mask, rot, sample, bottom, center = _scene_args(vectors, 0, np.float32)
     c, s = np.cos(0.4), np.sin(0.4)
     about_approach = np.array([[1, 0, 0], [0, c, -s], [0, s, c]], np.float32)
@@ -172,12 +172,15 @@ def test_vmap_equals_single_and_empty_crop(vectors, monkeypatch):
     compact = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, max_points=n_pts,
                            max_shadow=max(n_sh, 1))  # fmt: skip
     np.testing.assert_array_equal(np.asarray(compact), batch)
-    # Hands imaged in groups of similar volume counts come back in their order, same bits.
-    import jaxgrasp.grasp.gpd_image as gi
+    # Hands imaged in chunks of similar volume counts (the last one padded), point and
+    # shadow channels apart, come back in their order with the same bits.
+    from jaxgrasp.grasp.gpd_image import hand_images
 
-    monkeypatch.setattr(gi, "MIN_GROUP", 1)
-    grouped = gi.hand_images(pts, nrm, mask, sh, sh_mask, *hands, groups=3)
-    np.testing.assert_array_equal(np.asarray(grouped), batch)
+    for chunk in (1, 2, None):
+        chunked = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk)
+        np.testing.assert_array_equal(np.asarray(chunked), batch)
+    assert hand_images(pts, nrm, mask, sh, sh_mask, *(h[:0] for h in hands)).shape == (
+        0, 60, 60, 15)  # fmt: skip
     # Both evaluation orders of the per-pixel running updates give the same bits.
     for order in ORDERS:
         again = grasp_images(pts, nrm, mask, sh, sh_mask, *hands, order=order)

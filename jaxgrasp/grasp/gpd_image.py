@@ -308,24 +308,46 @@ def grasp_image(
     points, rot = jnp.asarray(points), jnp.asarray(rot)
     _check_shapes(points, normals, mask, shadow, shadow_mask, rot, sample)
     real = jnp.promote_types(jnp.promote_types(points.dtype, rot.dtype), jnp.float32)
-    size, sample = geom.image_size, jnp.asarray(sample)
-    hand = (rot, sample, bottom, center)
+    hand = (rot, jnp.asarray(sample), bottom, center)
+    return _interleave(_point_channels(points, normals, mask, hand, geom, real, order),
+                       _shadow_channels(shadow, shadow_mask, hand, geom, real, order,
+                                        shadow_mean))  # fmt: skip
+
+
+def _point_channels(points, normals, mask, hand, geom, real, order):
+    """uint8 (size, size, 12): [nx, ny, nz, depth] of each projection, from the points."""
+    size = geom.image_size
     dep_p, seg_p = _streams(*_cropped_unit(points, mask, *hand, geom, real), size, real)
-    savg, count_s = _shadow_means(*_cropped_unit(shadow, shadow_mask, *hand, geom, real), size,
-                                  real, shadow_mean, order)  # fmt: skip
-    n_hand = _hand_frame(jnp.asarray(normals), rot, jnp.zeros((3,), real), real)
+    n_hand = _hand_frame(jnp.asarray(normals), hand[0], jnp.zeros((3,), real), real)
     abs_n = jnp.abs(n_hand).astype(jnp.float32)
     nrm, davg = _accumulate(abs_n, dep_p, seg_p, real, order)
-
-    hit_p, hit_s = seg_p[2] > 0, count_s > 0
-    depth = jnp.where(hit_p, (1.0 - davg.astype(real)).astype(jnp.float32), 0.0)
-    smax = jnp.max(jnp.where(hit_s, savg, -jnp.inf), axis=1, keepdims=True)
-    shade = jnp.where(hit_s, smax - savg, 0.0)
+    depth = jnp.where(seg_p[2] > 0, (1.0 - davg.astype(real)).astype(jnp.float32), 0.0)
     groups = []
     for i in range(NUM_PROJECTIONS):
-        for img in (nrm[i], depth[i][:, None], shade[i][:, None]):
+        for img in (nrm[i], depth[i][:, None]):
             groups.append(_dilate_normalise_u8(img.reshape(size, size, -1), real))
     return jnp.concatenate(groups, axis=-1)
+
+
+def _shadow_channels(shadow, shadow_mask, hand, geom, real, order, shadow_mean):
+    """uint8 (size, size, 3): the shadow channel of each projection."""
+    size = geom.image_size
+    savg, count_s = _shadow_means(*_cropped_unit(shadow, shadow_mask, *hand, geom, real), size,
+                                  real, shadow_mean, order)  # fmt: skip
+    hit_s = count_s > 0
+    smax = jnp.max(jnp.where(hit_s, savg, -jnp.inf), axis=1, keepdims=True)
+    shade = jnp.where(hit_s, smax - savg, 0.0)
+    return jnp.concatenate(
+        [_dilate_normalise_u8(shade[i].reshape(size, size, 1), real)
+         for i in range(NUM_PROJECTIONS)], axis=-1)  # fmt: skip
+
+
+def _interleave(point_ch, shadow_ch):
+    """(..., 12) point and (..., 3) shadow channels -> GPD's (..., 15): 5 per projection."""
+    parts = []
+    for i in range(NUM_PROJECTIONS):
+        parts += [point_ch[..., 4 * i : 4 * i + 4], shadow_ch[..., i : i + 1]]
+    return jnp.concatenate(parts, axis=-1)
 
 
 ORDERS = ("pixels", "points")
@@ -476,39 +498,95 @@ def quarter_octave(n: int, step: int = 64, minimum: int = 256) -> int:
     return max(int(step * -(-int(np.ceil(size)) // step)), n)
 
 
-HAND_GROUPS = 4  # hands are imaged in this many groups of similar volume counts
-MIN_GROUP = 64  # ... each of at least this many hands (fewer hands: one group)
+# Hands per compiled call of `hand_images`: a fixed size, so that the compiled programs
+# depend on the cloud's and the volume's sizes only, never on how many hands come. On a
+# 2-core CPU, three mug views' first calls took 43 s with 512 (67.7 s with 4 groups of
+# each call's own size), warm calls 13.4 s (14.0 s); 256 gave 57.5 s and 13.0 s.
+HAND_CHUNK = 512
+
+
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "order"))
+def _point_images(points, normals, mask, rots, samples, bottoms, centers, geom, batch_size,
+                  max_points, order):  # fmt: skip
+    points, rots, mask = jnp.asarray(points), jnp.asarray(rots), jnp.asarray(mask, bool)
+    normals = jnp.asarray(normals)
+    real = jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
+
+    def one(hand):
+        pts, nrm, m = _compact(points, normals, mask, hand, geom, real, max_points)
+        return _point_channels(pts, nrm, m, hand, geom, real, order)
+
+    return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
+
+
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_shadow", "order", "shadow_mean"))
+def _shadow_images(shadow, shadow_mask, rots, samples, bottoms, centers, geom, batch_size,
+                   max_shadow, order, shadow_mean):  # fmt: skip
+    shadow, rots = jnp.asarray(shadow), jnp.asarray(rots)
+    shadow_mask = jnp.asarray(shadow_mask, bool)
+    real = jnp.promote_types(jnp.promote_types(shadow.dtype, rots.dtype), jnp.float32)
+
+    def one(hand):
+        sh, _, shm = _compact(shadow, None, shadow_mask, hand, geom, real, max_shadow)
+        return _shadow_channels(sh, shm, hand, geom, real, order, shadow_mean)
+
+    return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
+
+
+def _chunked(fn, counts: np.ndarray, hands, chunk: int, limit: int) -> Array:
+    """fn(hands_of_chunk, size) over the hands sorted by `counts`, largest first, `chunk`
+    at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`,
+    at most `limit`); the outputs back in the hands' order. The last chunk, the one of the
+    fewest points, is padded with copies of its last hand."""
+    g = len(counts)
+    order = np.argsort(-np.asarray(counts, np.int64), kind="stable")
+    n_chunks = -(-g // chunk)
+    ids = np.concatenate([order, np.repeat(order[-1:], n_chunks * chunk - g)])
+    outs = []
+    for j in range(n_chunks):
+        sel = ids[j * chunk : (j + 1) * chunk]
+        size = min(quarter_octave(counts[sel].max(initial=0)), limit)
+        outs.append(fn(tuple(h[sel] for h in hands), size))
+    return jnp.concatenate(outs)[:g][np.argsort(order)]
 
 
 def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
                 geom: ImageGeometry = ImageGeometry(), batch_size: int | None = 32,
                 order: str | None = None, shadow_mean: str = "sum",
-                groups: int = HAND_GROUPS) -> UInt8[Array, "g size size 15"]:  # fmt: skip
-    """`grasp_images`, each image built from the points inside its hand's volume only.
+                chunk: int | None = None) -> UInt8[Array, "g size size 15"]:  # fmt: skip
+    """`grasp_images`, each image built from the points inside its hand's volume only: the
+    same bits.
 
-    `volume_counts` gives the points (and shadow points) each hand's volume holds. Hands are
-    sorted by that count and cut into `groups` equal groups (when each has MIN_GROUP hands);
-    each group's rows are compacted to its own largest count, rounded up by `quarter_octave` (a
-    few compiled sizes per octave). The counts vary about 2x between hands, so a hand with
-    few points no longer pays for the fullest one. Same images as `grasp_images` over every
-    point, in the hands' order; one host sync for the counts.
+    `volume_counts` gives the points (and shadow points) each hand's volume holds (one host
+    sync). The point channels and the shadow channels are imaged apart: hands sorted by
+    their count go `chunk` at a time (None: HAND_CHUNK, 512) through a compiled
+    call whose rows are compacted to the chunk's largest count, rounded up by
+    `quarter_octave`. The counts vary about 2x between hands, so a hand with few points no
+    longer pays for the fullest one; and since a compiled call depends only on the cloud's
+    (or shadow's) padded size and one rounded count, a few programs serve any number of
+    hands and views.
     """
+    if shadow_mean not in SHADOW_MEANS:
+        raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
+    order = _order(order)
     hands = tuple(jnp.asarray(h) for h in (rots, samples, bottoms, centers))
     n_pts, n_sh = (np.asarray(c) for c in volume_counts(points, mask, shadow, shadow_mask, *hands))
-    g = len(n_pts)
-    k = groups if groups >= 1 and g >= groups * MIN_GROUP else 1
-    parts, order_all = [], np.argsort(n_pts + n_sh, kind="stable")
-    for ids in np.array_split(order_all, k):
-        sub = hands if k == 1 else tuple(h[ids] for h in hands)
-        parts.append(grasp_images(
-            points, normals, mask, shadow, shadow_mask, *sub, geom=geom, batch_size=batch_size,
-            max_points=min(quarter_octave(n_pts[ids].max(initial=0)), np.shape(points)[0]),
-            max_shadow=min(quarter_octave(n_sh[ids].max(initial=0)), np.shape(shadow)[0]),
-            order=order, shadow_mean=shadow_mean,
-        ))  # fmt: skip
-    if k == 1:
-        return parts[0]
-    return jnp.concatenate(parts)[np.argsort(order_all)]
+    g, size = len(n_pts), geom.image_size
+    if g == 0:
+        return jnp.zeros((0, size, size, 5 * NUM_PROJECTIONS), jnp.uint8)
+    chunk = max(1, min(int(HAND_CHUNK if chunk is None else chunk), g))
+    batch = chunk if batch_size is None else min(batch_size, chunk)
+    pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
+    sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
+
+    def point_ch(h, n):
+        return _point_images(pts, nrm, msk, *h, geom, batch, n, order)
+
+    def shadow_ch(h, n):
+        return _shadow_images(sh, shm, *h, geom, batch, n, order, shadow_mean)
+
+    return _interleave(_chunked(point_ch, n_pts, hands, chunk, np.shape(points)[0]),
+                       _chunked(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0]))  # fmt: skip
 
 
 def gpd_shadow(
