@@ -501,7 +501,9 @@ def quarter_octave(n: int, step: int = 64, minimum: int = 256) -> int:
 # Hands per compiled call of `hand_images`: a fixed size, so that the compiled programs
 # depend on the cloud's and the volume's sizes only, never on how many hands come. On a
 # 2-core CPU, three mug views' first calls took 43 s with 512 (67.7 s with 4 groups of
-# each call's own size), warm calls 13.4 s (14.0 s); 256 gave 57.5 s and 13.0 s.
+# each call's own size), warm calls 13.4 s (14.0 s); 256 gave 57.5 s and 13.0 s. On the
+# complete 8192-point mug (bench/grasp.py) 512 compiles in 9.8 s (15.8 s) but scores its
+# 1539 hands in 3.15 s (2.89 s): coarser chunks pad more.
 HAND_CHUNK = 512
 
 
@@ -537,14 +539,16 @@ def _chunked(fn, counts: np.ndarray, hands, chunk: int, limit: int) -> Array:
     """fn(hands_of_chunk, size) over the hands sorted by `counts`, largest first, `chunk`
     at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`,
     at most `limit`); the outputs back in the hands' order. The last chunk, the one of the
-    fewest points, is padded with copies of its last hand."""
+    fewest points, holds the rest, padded with copies of its last hand to a quarter-octave
+    count of hands (at most 19% more)."""
     g = len(counts)
     order = np.argsort(-np.asarray(counts, np.int64), kind="stable")
-    n_chunks = -(-g // chunk)
-    ids = np.concatenate([order, np.repeat(order[-1:], n_chunks * chunk - g)])
     outs = []
-    for j in range(n_chunks):
-        sel = ids[j * chunk : (j + 1) * chunk]
+    for start in range(0, g, chunk):
+        sel = order[start : start + chunk]
+        if len(sel) < chunk:
+            n = min(quarter_octave(len(sel), step=16, minimum=16), chunk)
+            sel = np.concatenate([sel, np.repeat(sel[-1:], n - len(sel))])
         size = min(quarter_octave(counts[sel].max(initial=0)), limit)
         outs.append(fn(tuple(h[sel] for h in hands), size))
     return jnp.concatenate(outs)[:g][np.argsort(order)]
