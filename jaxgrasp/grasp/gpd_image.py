@@ -500,8 +500,8 @@ def quarter_octave(n: int, step: int = 64, minimum: int = 256) -> int:
 
 # Hands per compiled call of `hand_images`: a fixed size, so that the compiled programs
 # depend on the cloud's and the volume's sizes only, never on how many hands come. On a
-# 2-core CPU, three mug views' first calls took 43 s with 512 (67.7 s with 4 groups of
-# each call's own size), warm calls 13.4 s (14.0 s); 256 gave 57.5 s and 13.0 s. On the
+# 2-core CPU, three mug views' first calls took 49.4 s with 512 (67.7 s with 4 groups of
+# each call's own size), warm calls 13.6 s (14.0 s); 256 gave 57.5 s and 13.0 s. On the
 # complete 8192-point mug (bench/grasp.py) 512 compiles in 9.8 s (15.8 s) but scores its
 # 1539 hands in 3.15 s (2.89 s): coarser chunks pad more.
 HAND_CHUNK = 512
