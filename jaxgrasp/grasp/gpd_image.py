@@ -578,8 +578,8 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     g, size = len(n_pts), geom.image_size
     if g == 0:
         return jnp.zeros((0, size, size, 5 * NUM_PROJECTIONS), jnp.uint8)
-    chunk = max(1, min(int(HAND_CHUNK if chunk is None else chunk), g))
-    batch = chunk if batch_size is None else min(batch_size, chunk)
+    chunk = max(1, int(HAND_CHUNK if chunk is None else chunk))  # fewer hands: one padded chunk
+    batch = min(chunk, g) if batch_size is None else min(batch_size, chunk, g)
     pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
     sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
 
