@@ -507,13 +507,9 @@ def quarter_octave(n: int, step: int = 64, minimum: int = 256) -> int:
 HAND_CHUNK = 512
 
 
-@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "order"))
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "order", "real"))
 def _point_images(points, normals, mask, rots, samples, bottoms, centers, geom, batch_size,
-                  max_points, order):  # fmt: skip
-    points, rots, mask = jnp.asarray(points), jnp.asarray(rots), jnp.asarray(mask, bool)
-    normals = jnp.asarray(normals)
-    real = jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
-
+                  max_points, order, real):  # fmt: skip
     def one(hand):
         pts, nrm, m = _compact(points, normals, mask, hand, geom, real, max_points)
         return _point_channels(pts, nrm, m, hand, geom, real, order)
@@ -521,13 +517,12 @@ def _point_images(points, normals, mask, rots, samples, bottoms, centers, geom, 
     return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
 
 
-@partial(jax.jit, static_argnames=("geom", "batch_size", "max_shadow", "order", "shadow_mean"))
+@partial(
+    jax.jit,
+    static_argnames=("geom", "batch_size", "max_shadow", "order", "shadow_mean", "real"),
+)
 def _shadow_images(shadow, shadow_mask, rots, samples, bottoms, centers, geom, batch_size,
-                   max_shadow, order, shadow_mean):  # fmt: skip
-    shadow, rots = jnp.asarray(shadow), jnp.asarray(rots)
-    shadow_mask = jnp.asarray(shadow_mask, bool)
-    real = jnp.promote_types(jnp.promote_types(shadow.dtype, rots.dtype), jnp.float32)
-
+                   max_shadow, order, shadow_mean, real):  # fmt: skip
     def one(hand):
         sh, _, shm = _compact(shadow, None, shadow_mask, hand, geom, real, max_shadow)
         return _shadow_channels(sh, shm, hand, geom, real, order, shadow_mean)
@@ -582,12 +577,14 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     batch = min(chunk, g) if batch_size is None else min(batch_size, chunk, g)
     pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
     sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
+    # one geometry dtype for both halves, as `grasp_image` has (from the points and rots)
+    real = jnp.promote_types(jnp.promote_types(pts.dtype, hands[0].dtype), jnp.float32)
 
     def point_ch(h, n):
-        return _point_images(pts, nrm, msk, *h, geom, batch, n, order)
+        return _point_images(pts, nrm, msk, *h, geom, batch, n, order, real)
 
     def shadow_ch(h, n):
-        return _shadow_images(sh, shm, *h, geom, batch, n, order, shadow_mean)
+        return _shadow_images(sh, shm, *h, geom, batch, n, order, shadow_mean, real)
 
     return _interleave(_chunked(point_ch, n_pts, hands, chunk, np.shape(points)[0]),
                        _chunked(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0]))  # fmt: skip

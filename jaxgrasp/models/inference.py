@@ -222,19 +222,15 @@ def _resolve(model_or_params, num_samples, std_kind: str):
         cfg = model_or_params.cfg
     else:
         pair = model_or_params
-        if not (
-            isinstance(pair, tuple | list)
-            and len(pair) == 2
-            and isinstance(pair[0], nnx.GraphDef)
-            and isinstance(pair[1], nnx.State)
-        ):
-            got = (
-                ", ".join(type(x).__name__ for x in pair) if isinstance(pair, tuple | list) else ""
-            )
+        is_seq = isinstance(pair, tuple | list)
+        if not (is_seq and len(pair) == 2 and isinstance(pair[0], nnx.GraphDef)
+                and isinstance(pair[1], nnx.State)):  # fmt: skip
+            got = type(pair).__name__
+            if is_seq:
+                got += f" of ({', '.join(type(x).__name__ for x in pair)})"
             raise InputError(
-                "the model must be a CompletionNet or its nnx.split (GraphDef, State); got "
-                f"{type(pair).__name__}" + (f" of ({got})" if got else "")
-            )  # fmt: skip
+                f"the model must be a CompletionNet or its nnx.split (GraphDef, State); got {got}"
+            )
         graphdef, params = pair
         cfg = nnx.merge(graphdef, params).cfg
     if std_kind not in STD_KINDS:
