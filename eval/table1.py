@@ -26,7 +26,9 @@ Precision@1: the share of trials whose first grasp succeeds; Precision@5: succes
 5 x trials. 95% intervals: Wilson per object; for the mean over objects a bootstrap that
 resamples trials within each object (2000 draws). Outputs in --out: perception_<obj>.npz and
 outcomes_<obj>.json (a rerun with the same arguments reuses them: resumable; each object
-runs in a child process unless --same-process), table1.md (the
+runs in a child process unless --same-process; while an object's perception runs, its
+finished trials are kept in perception_<obj>.part.npz, so an interrupted object resumes at
+the trial it stopped in), table1.md (the
 paper's layout, beside its real-robot numbers), table1.csv, sweep.csv, table1.png, run.json
 (arguments, seeds, versions, times).
 """
@@ -134,8 +136,17 @@ def perceive_trial(cloud, T_cam, model, scorers, seed: int, weights: dict) -> di
     return out
 
 
-def perceive_object(name, trials, seed, scorers, model, weights, impl):
-    """Scenes (placed, settled), views and candidates of one object's trials."""
+def perceive_object(
+    name, trials, seed, scorers, model, weights, impl, part: Path | None = None, tag: str = ""
+):
+    """Scenes (placed, settled), views and candidates of one object's trials.
+
+    With `part`, the settled scenes and every finished trial's candidates are saved there
+    (atomically, after each trial, under `tag`), and a rerun with the same tag continues
+    from the first unfinished trial: a run cut short (a time limit, a machine taken back)
+    loses at most one trial's perception. Each trial draws only from its own generator
+    (`trials.trial_rng(seed, i)`), so the resumed result is the uninterrupted one.
+    """
     from jaxgrasp.sim.perception import partial_view
     from jaxgrasp.sim.scene import scene_for
     from jaxgrasp.sim.trials import object_pose, random_placement, settle, trial_rng
@@ -143,14 +154,20 @@ def perceive_object(name, trials, seed, scorers, model, weights, impl):
     scene = scene_for(name)
     rngs = [trial_rng(seed, i) for i in range(trials)]
     placed = np.stack([random_placement(scene, r) for r in rngs])
-    obj7, settle_bad = settle(scene, placed, impl)
+    saved = _load_part(part, tag)
+    if saved is None:
+        obj7, settle_bad = settle(scene, placed, impl)
+        per_trial, n_points = [], []
+    else:
+        obj7, settle_bad, per_trial, n_points = saved
     poses = object_pose(obj7)
-    per_trial, n_points = [], []
-    for i, rng in enumerate(rngs):
-        cloud, T_cam = partial_view(scene, poses[i], rng)
+    for i in range(len(per_trial), trials):
+        cloud, T_cam = partial_view(scene, poses[i], rngs[i])
         n_points.append(len(cloud))
         per_trial.append(perceive_trial(cloud, T_cam, model, scorers,
-                                        int(rng.integers(2**31)), weights))  # fmt: skip
+                                        int(rngs[i].integers(2**31)), weights))  # fmt: skip
+        if part is not None and i + 1 < trials:
+            _save_part(part, tag, obj7, settle_bad, per_trial, n_points)
     data = {"obj7": obj7, "settle_invalid": settle_bad, "n_points": np.array(n_points)}
     for scorer in scorers:
         for source in SOURCES:
@@ -164,6 +181,35 @@ def perceive_object(name, trials, seed, scorers, model, weights, impl):
                 rows = [t.get(k, np.full(shape, fill)) for t in per_trial]
                 data[k] = np.stack(rows)
     return scene, data
+
+
+def _save_part(part: Path, tag: str, obj7, settle_bad, per_trial: list[dict], n_points) -> None:
+    """The finished trials of an object so far (trial i's fields under "i:<field>")."""
+    arrays = {f"{i}:{k}": v for i, t in enumerate(per_trial) for k, v in t.items()}
+    _atomic_npz(part, tag=np.array(tag), obj7=obj7, settle_invalid=settle_bad,
+                n_points=np.array(n_points, np.int64), done=np.array(len(per_trial)),
+                **arrays)  # fmt: skip
+
+
+def _load_part(part: Path | None, tag: str):
+    """(obj7, settle_invalid, per_trial, n_points) saved by `_save_part` under `tag`, or None
+    (no file, another run's tag, or a file that cannot be read: perception starts over)."""
+    if part is None or not part.is_file():
+        return None
+    try:
+        z = np.load(part, allow_pickle=False)
+        if str(z["tag"]) != tag:
+            return None
+        done = int(z["done"])
+        per_trial = [{} for _ in range(done)]
+        for key in z.files:
+            i, sep, field = key.partition(":")
+            if sep and i.isdigit() and int(i) < done:
+                per_trial[int(i)][field] = z[key]
+        return z["obj7"], z["settle_invalid"], per_trial, [int(n) for n in z["n_points"]]
+    except (OSError, ValueError, KeyError) as e:
+        print(f"  {part.name}: unreadable ({e}); perception starts over", file=sys.stderr)
+        return None
 
 
 # ----------------------------------------------------------------------------- methods
@@ -256,9 +302,11 @@ def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dic
         if str(z["tag"]) == tag:
             data = {k: z[k] for k in z.files if k != "tag"}
     if data is None:
+        part = out_dir / f"perception_{name}.part.npz"
         scene, data = perceive_object(name, args.trials, args.seed, args.scorers, model,
-                                      weights, args.impl)  # fmt: skip
+                                      weights, args.impl, part=part, tag=tag)  # fmt: skip
         _atomic_npz(pfile, tag=np.array(tag), **data)
+        part.unlink(missing_ok=True)
     else:
         from jaxgrasp.sim.scene import scene_for
 

@@ -83,3 +83,40 @@ def test_child_argv_drops_the_object_list():
     argv = ["--trials", "10", "--objects", "025_mug", "055_baseball", "--out", "x"]
     assert table1._without_objects(argv) == ["--trials", "10", "--out", "x"]
     assert table1._without_objects(["--seed", "1"]) == ["--seed", "1"]
+
+
+def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
+    """An object's perception cut short after two trials continues at the third, and gives
+    what an uninterrupted run gives (each trial draws from its own generator)."""
+    calls = []
+
+    def fake_trial(cloud, T_cam, model, scorers, seed, weights):
+        calls.append(seed)
+        if len(calls) == 3 and fail["now"]:
+            raise KeyboardInterrupt  # the run is stopped inside the third trial
+        return {
+            "gpd/partial/score": np.full(K, float(len(cloud))) + seed % 97,
+            "gpd/partial/valid": np.ones(K, bool),
+        }
+
+    monkeypatch.setattr(table1, "perceive_trial", fake_trial)
+    part = tmp_path / "perception_box.part.npz"
+    fail = {"now": True}
+    with pytest.raises(KeyboardInterrupt):
+        table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t")
+    assert part.is_file() and int(np.load(part)["done"]) == 2
+    first_seeds = list(calls[:2])
+    calls.clear()
+    fail["now"] = False
+    _, resumed = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t")
+    assert len(calls) == 2  # trials 2 and 3 only
+    calls.clear()
+    _, whole = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c")
+    assert calls[:2] == first_seeds and len(calls) == 4
+    assert resumed.keys() == whole.keys()
+    for k in whole:
+        np.testing.assert_array_equal(resumed[k], whole[k], err_msg=k)
+    # Another run's tag (other trials, seed or scorers) does not reuse the file.
+    calls.clear()
+    table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="other")
+    assert len(calls) == 4
