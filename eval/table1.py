@@ -43,6 +43,7 @@ import os
 import subprocess
 import sys
 import time
+import zipfile
 from collections import Counter
 from pathlib import Path
 
@@ -197,17 +198,17 @@ def _load_part(part: Path | None, tag: str):
     if part is None or not part.is_file():
         return None
     try:
-        z = np.load(part, allow_pickle=False)
-        if str(z["tag"]) != tag:
-            return None
-        done = int(z["done"])
-        per_trial = [{} for _ in range(done)]
-        for key in z.files:
-            i, sep, field = key.partition(":")
-            if sep and i.isdigit() and int(i) < done:
-                per_trial[int(i)][field] = z[key]
-        return z["obj7"], z["settle_invalid"], per_trial, [int(n) for n in z["n_points"]]
-    except (OSError, ValueError, KeyError) as e:
+        with np.load(part, allow_pickle=False) as z:
+            if str(z["tag"]) != tag:
+                return None
+            done = int(z["done"])
+            per_trial = [{} for _ in range(done)]
+            for key in z.files:
+                i, sep, field = key.partition(":")
+                if sep and i.isdigit() and int(i) < done:
+                    per_trial[int(i)][field] = z[key]
+            return z["obj7"], z["settle_invalid"], per_trial, [int(n) for n in z["n_points"]]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
         print(f"  {part.name}: unreadable ({e}); perception starts over", file=sys.stderr)
         return None
 

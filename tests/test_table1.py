@@ -120,3 +120,9 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     calls.clear()
     table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="other")
     assert len(calls) == 4
+    # A cut-off file (a disk filled up mid-write elsewhere) starts the object over.
+    table1._save_part(part, "t", np.zeros((4, 7)), np.zeros(4, bool), [], [])
+    part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
+    calls.clear()
+    table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t")
+    assert len(calls) == 4
