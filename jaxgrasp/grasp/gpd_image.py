@@ -272,6 +272,12 @@ def _dilate_normalise_u8(img: Float[Array, "h w c"], real) -> UInt8[Array, "h w 
     return jnp.clip(jnp.round(y * jnp.float32(255.0)), 0, 255).astype(jnp.uint8)
 
 
+def _geometry_dtype(points, rots):
+    """The dtype the hand-frame geometry is computed in: the points' and rotations' dtype,
+    at least float32 (float64 under x64 inputs)."""
+    return jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
+
+
 def grasp_image(
     points: Float[ArrayLike, "p 3"],
     normals: Float[ArrayLike, "p 3"],
@@ -307,7 +313,7 @@ def grasp_image(
         raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
     points, rot = jnp.asarray(points), jnp.asarray(rot)
     _check_shapes(points, normals, mask, shadow, shadow_mask, rot, sample)
-    real = jnp.promote_types(jnp.promote_types(points.dtype, rot.dtype), jnp.float32)
+    real = _geometry_dtype(points, rot)
     hand = (rot, jnp.asarray(sample), bottom, center)
     return _interleave(_point_channels(points, normals, mask, hand, geom, real, order),
                        _shadow_channels(shadow, shadow_mask, hand, geom, real, order,
@@ -425,7 +431,7 @@ def volume_counts(
     """Points and shadow points inside each grasp's image volume, (G,) each: the sizes to
     pass to `grasp_images` as max_points / max_shadow (their maximum, or a bucket above)."""
     points, rots = jnp.asarray(points), jnp.asarray(rots)
-    real = jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
+    real = _geometry_dtype(points, rots)
 
     def one(hand):
         _, ip = _cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)
@@ -473,7 +479,7 @@ def grasp_images(
     points, normals = jnp.asarray(points), jnp.asarray(normals)
     mask, shadow = jnp.asarray(mask, bool), jnp.asarray(shadow)
     shadow_mask = jnp.asarray(shadow_mask, bool)
-    real = jnp.promote_types(jnp.promote_types(points.dtype, rots.dtype), jnp.float32)
+    real = _geometry_dtype(points, rots)
     if batch_size is None:
         batch_size = max(rots.shape[0], 1)
 
@@ -577,8 +583,7 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     batch = min(chunk, g) if batch_size is None else min(batch_size, chunk, g)
     pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
     sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
-    # one geometry dtype for both halves, as `grasp_image` has (from the points and rots)
-    real = jnp.promote_types(jnp.promote_types(pts.dtype, hands[0].dtype), jnp.float32)
+    real = _geometry_dtype(pts, hands[0])  # one for both halves, as `grasp_image` has
 
     def point_ch(h, n):
         return _point_images(pts, nrm, msk, *h, geom, batch, n, order, real)
