@@ -16,6 +16,9 @@ scene: arm capsules, the 2F-85's boxes and pads, the table and every hull of the
   steps/s   worlds x steps / run;  trials/min: a trial is 5 grasps of 2600 steps, so
             60 x worlds / 5 / (run x 2600 / steps)
 
+--linesearch early mjx times MJX's solver both with its line search stopped once every
+world has converged (the default, `engines.early_exit_linesearch`: the same states) and
+with MJX's own fixed-length scan of ls_iterations steps, on the same worlds.
 --c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
 the same run, so the ratio is measured side by side. Target (issue brief): >= 300 k
 env-steps/s at 4096 worlds with a YCB object on an H100.
@@ -73,7 +76,8 @@ def make_worlds(scene, n: int, placements: int, seed: int):
     return qpos0, ctrl, [sch.ends[p] for p in PHASES], float(plan.reachable.mean())
 
 
-def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int):
+def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
+                 linesearch: str = "early"):  # fmt: skip
     from jaxgrasp.sim import engines
 
     c = np.ascontiguousarray(ctrl[:, :steps])
@@ -81,7 +85,7 @@ def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int):
     times = []
     for _ in range(repeats + 1):
         t = time.perf_counter()
-        out = engines.rollout(scene, qpos0, qvel, c, [steps], impl)
+        out = engines.rollout(scene, qpos0, qvel, c, [steps], impl, linesearch)
         times.append(time.perf_counter() - t)
     run = statistics.median(times[1:]) if repeats else times[0]
     return max(times[0] - run, 0.0), run, float(out.invalid.mean())
@@ -96,6 +100,9 @@ def main() -> None:
                    help="steps of each grasp's controls to time (default: all 2600)")  # fmt: skip
     p.add_argument("--c-worlds", type=int, default=0,
                    help="also time impl c on this many of the same worlds (0: skip)")  # fmt: skip
+    p.add_argument("--linesearch", nargs="+", default=["early"], choices=["early", "mjx"],
+                   help="impl jax: MJX's line search stopped when converged (early) and/or "
+                        "its fixed-length scan (mjx), timed side by side")  # fmt: skip
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
@@ -116,9 +123,12 @@ def main() -> None:
         qpos0, ctrl, _, reach = make_worlds(scene, max(a.worlds + [a.c_worlds]), a.placements,
                                             a.seed)  # fmt: skip
         for n in a.worlds:
-            comp, run, bad = time_rollout(scene, qpos0[:n], ctrl[:n], a.steps, a.impl, a.repeats)
-            rows.append((name, hulls, a.impl, n, comp, run, bad, reach))
-            print(f"  {name} {a.impl} {n}: compile {comp:.1f} s, run {run:.2f} s", flush=True)
+            for ls in a.linesearch if a.impl == "jax" else ["early"]:
+                comp, run, bad = time_rollout(scene, qpos0[:n], ctrl[:n], a.steps, a.impl,
+                                              a.repeats, ls)  # fmt: skip
+                impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
+                rows.append((name, hulls, impl, n, comp, run, bad, reach))
+                print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s", flush=True)
         if a.c_worlds:
             comp, run, bad = time_rollout(scene, qpos0[: a.c_worlds], ctrl[: a.c_worlds],
                                           a.steps, "c", a.repeats)  # fmt: skip
@@ -132,12 +142,18 @@ def main() -> None:
           "| trials/min | invalid | ratio to c |")  # fmt: skip
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     c_rate = {r[0]: r[3] * a.steps / r[5] for r in rows if r[2] == "c"}
+    own = {(r[0], r[3]): r[5] for r in rows if r[2] == "jax (mjx ls)"}
     for name, hulls, impl, n, comp, run, bad, _ in rows:
         rate = n * a.steps / run
         tpm = 60 * n / GRASPS_PER_TRIAL / (run * STEPS_PER_GRASP / a.steps)
         ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
         print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
               f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
+    for (name, n), t_own in own.items():
+        early = [r[5] for r in rows if r[:1] == (name,) and r[2] == "jax (early ls)" and r[3] == n]
+        if early:
+            print(f"\n{name}, {n} worlds: MJX's own line search / early exit = "
+                  f"{t_own / early[0]:.2f}x run time")  # fmt: skip
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
 

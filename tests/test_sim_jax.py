@@ -38,3 +38,43 @@ def test_jax_and_c_give_the_same_outcome(menagerie_root):
     np.testing.assert_allclose(j.lift, c.lift, atol=2e-3)
     np.testing.assert_allclose(j.slip, c.slip, atol=2e-3)
     np.testing.assert_array_equal(j.pads_end, c.pads_end)
+
+
+@pytest.mark.slow
+def test_early_exit_linesearch_gives_mjx_own_bits(menagerie_root):
+    """MJX's solver traced with the early-exit line search steps the same states, bit for
+    bit, as with MJX's own fixed-length one (worlds in contact: the box pinched and lifted)."""
+    from jaxgrasp.sim import engines
+    from jaxgrasp.sim.arm import plan_grasps
+    from jaxgrasp.sim.phases import grasp_controls
+
+    scene = scene_for("box", SHORT)
+    T = np.eye(4)
+    T[2, 3] = trials.SETTLE_DROP
+    obj, _ = trials.settle(scene, T[None], impl="c")
+    G = np.tile(np.eye(4), (2, 1, 1))
+    G[:, :3, :3] = TOP_DOWN
+    G[:, :3, 3] = [[0.0, 0.0, 0.095], [0.0, 0.01, 0.09]]
+    plan = plan_grasps(scene, G)
+    ctrl = grasp_controls(scene, plan)
+    q0 = trials.scene_qpos(scene, plan.q_pre, np.repeat(obj, 2, axis=0))
+    start = ctrl.shape[1] - 40  # into the lift: pads, object and table in contact
+    mid = engines.rollout(scene, q0, np.zeros((2, scene.model.nv)), ctrl[:, :start], [start])
+    qp, qv, c = mid.qpos[:, 0], mid.qvel[:, 0], ctrl[:, start : start + 12]
+
+    import jax
+    from mujoco import mjx
+
+    mx = engines._mjx_model(scene, "jax")
+    own = str(jax.make_jaxpr(lambda d: mjx.step(mx, d))(mjx.make_data(mx)))
+    with engines.early_exit_linesearch():  # a new function: traced anew
+        patched = str(jax.make_jaxpr(lambda d: mjx.step(mx, d))(mjx.make_data(mx)))
+    assert patched.count("while[") == own.count("while[") + 1  # the line search's scan
+    assert patched.count("scan[") == own.count("scan[") - 1
+
+    mjx_own = engines.rollout(scene, qp, qv, c, [6, 12], "jax", linesearch="mjx")
+    early = engines.rollout(scene, qp, qv, c, [6, 12], "jax", linesearch="early")
+    for f in ("qpos", "qvel", "invalid"):
+        np.testing.assert_array_equal(getattr(early, f), getattr(mjx_own, f))
+    assert np.isfinite(early.qpos).all() and not early.invalid.any()
+    assert np.abs(early.qvel).max() > 1e-3  # the worlds move: pads and object in contact

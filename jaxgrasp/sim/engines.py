@@ -107,7 +107,7 @@ def _mjx_model(scene: Scene, impl: str):
 
 
 @functools.lru_cache(maxsize=8)
-def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...]):
+def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: str = "early"):
     """A jitted (qpos0 (N, nq), qvel0 (N, nv), controls (N, T, nu)) -> (qpos (N, R, nq),
     qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps."""
     import jax
@@ -149,22 +149,70 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...]):
     return jax.jit(jax.vmap(one))
 
 
-def _rollout_mjx(scene: Scene, qpos0, qvel0, controls, record, impl: str) -> Rollout:
+def _while_loop(cond_fun, body_fun, init_val, max_iter):
+    """MJX's `_while_loop_scan` (body_fun while cond_fun, at most max_iter times) as a
+    while_loop: the same steps, so the same bits, but it stops once every world is done."""
+    import jax
+
+    def cond(carry):
+        val, k = carry
+        return (k < max_iter) & cond_fun(val)
+
+    return jax.lax.while_loop(cond, lambda c: (body_fun(c[0]), c[1] + 1), (init_val, 0))[0]
+
+
+@contextlib.contextmanager
+def early_exit_linesearch(enabled: bool = True):
+    """Trace MJX's solver with a line search that stops when it has converged.
+
+    MJX runs its line search as a scan of `ls_iterations` steps (a `lax.cond` per step, so
+    that it can be differentiated); under vmap every world then evaluates every step, while
+    the worlds of a grasp need 4-8 on average (25 at the 99th percentile, mostly where the
+    bracket shrinks to float32 resolution). A while_loop runs as many steps as the slowest
+    world of the batch; each world's steps are the same, so the rollout's bits are the same
+    (tested). Nothing here differentiates through the simulation. Only the tracing inside
+    the block is affected; if MJX's private helper moves, MJX's own line search is used.
+    """
+    from mujoco.mjx._src import solver
+
+    orig = getattr(solver, "_while_loop_scan", None)
+    if not enabled or orig is None:
+        yield
+        return
+    solver._while_loop_scan = _while_loop
+    try:
+        yield
+    finally:
+        solver._while_loop_scan = orig
+
+
+def _rollout_mjx(scene: Scene, qpos0, qvel0, controls, record, impl, linesearch) -> Rollout:
     import jax.numpy as jnp
 
-    run = _mjx_runner(scene, impl, tuple(int(r) for r in record))
-    qpos, qvel, bad = run(
-        jnp.asarray(qpos0, jnp.float32),
-        jnp.asarray(qvel0, jnp.float32),
-        jnp.asarray(controls, jnp.float32),
-    )
+    run = _mjx_runner(scene, impl, tuple(int(r) for r in record), linesearch)
+    with early_exit_linesearch(impl == "jax" and linesearch == "early"):  # traced at 1st call
+        qpos, qvel, bad = run(
+            jnp.asarray(qpos0, jnp.float32),
+            jnp.asarray(qvel0, jnp.float32),
+            jnp.asarray(controls, jnp.float32),
+        )
     return Rollout(np.asarray(qpos, np.float64), np.asarray(qvel, np.float64), np.asarray(bad))
 
 
-def rollout(scene: Scene, qpos0, qvel0, controls, record, impl: str = "c") -> Rollout:
+LINESEARCHES = ("early", "mjx")
+
+
+def rollout(scene: Scene, qpos0, qvel0, controls, record, impl: str = "c",
+            linesearch: str = "early") -> Rollout:  # fmt: skip
     """Step N worlds through controls (N, T, nu); states after the (1-based, increasing) steps
-    in `record` (the last one must be T)."""
+    in `record` (the last one must be T).
+
+    linesearch (impl "jax"): "early", MJX's line search stopped once every world has
+    converged (`early_exit_linesearch`), or "mjx", its fixed-length scan; the same states.
+    """
     check_impl(impl)
+    if linesearch not in LINESEARCHES:
+        raise ValueError(f"linesearch must be one of {LINESEARCHES}, got {linesearch!r}")
     qpos0 = np.asarray(qpos0, np.float64).reshape(-1, scene.model.nq)
     qvel0 = np.asarray(qvel0, np.float64).reshape(-1, scene.model.nv)
     controls = np.asarray(controls, np.float64)
@@ -175,4 +223,4 @@ def rollout(scene: Scene, qpos0, qvel0, controls, record, impl: str = "c") -> Ro
         raise ValueError(f"record steps {record} must increase from >= 1 to T")
     if impl == "c":
         return _rollout_c(scene, qpos0, qvel0, controls, record)
-    return _rollout_mjx(scene, qpos0, qvel0, controls, record, impl)
+    return _rollout_mjx(scene, qpos0, qvel0, controls, record, impl, linesearch)
