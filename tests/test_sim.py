@@ -246,3 +246,30 @@ def test_thin_hull_keeps_the_volume_of_a_many_vertex_box():
     assert all(len(p) <= objects.MAX_HULL_VERTICES for p in pieces)
     volume = sum(trimesh.convex.convex_hull(p).volume for p in pieces)
     assert volume >= objects.MIN_THINNED_VOLUME * ball.convex_hull.volume * (1 - 1e-9)
+
+
+def test_mjx_contact_caps_shrink_mjx_arrays_and_leave_c_alone(menagerie_root):
+    """The MJX caps are the model's numerics: MJX's contact slots and constraint rows
+    shrink; MuJoCo's C engine steps the model exactly as without them."""
+    from mujoco import mjx
+
+    from jaxgrasp.sim.config import PhysicsConfig, SimConfig
+
+    free, capped = (
+        scene_for("box"),
+        scene_for(
+            "box", SimConfig(physics=PhysicsConfig(mjx_max_geom_pairs=4, mjx_max_contact_points=8))
+        ),
+    )
+    sizes = []
+    for s in (free, capped):
+        d = mjx.make_data(mjx.put_model(s.model))
+        sizes.append((d._impl.contact.geom.shape[0], d._impl.efc_J.shape[0]))
+    assert sizes[1][0] < sizes[0][0] and sizes[1][1] < sizes[0][1]
+    T = np.eye(4)
+    T[2, 3] = trials.SETTLE_DROP
+    a, _ = trials.settle(free, T[None], impl="c")
+    b, _ = trials.settle(capped, T[None], impl="c")
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(InputError, match="mjx_max_contact_points"):
+        PhysicsConfig(mjx_max_contact_points=0)

@@ -49,6 +49,13 @@ class PhysicsConfig:
       (apple, baseball, bleach, chips can, cracker box, drill, gelatin box, meat can, mug,
       mustard, soup can, sugar box).
     min_mass: 0.01 kg, so tiny objects keep a well-conditioned mass matrix.
+    mjx_max_geom_pairs / mjx_max_contact_points: MJX's own contact caps (the model's
+      "max_geom_pairs" and "max_contact_points" numerics; MuJoCo's C engine ignores them).
+      max_geom_pairs runs each collision function only on that many of its pairs, the
+      nearest by bounding sphere (planes are exempt); max_contact_points keeps that many of
+      each condim's contacts, the deepest. Both shrink MJX's fixed contact and constraint
+      arrays (104 slots and 352 constraint rows per world for a two-hull object), whose
+      every row the solver evaluates at every line-search step. -1: no cap.
     gravcomp: gravity compensation of the robot's own bodies, as Kinova's low-level
       controller does; without it the kp = 2000 servos sag ~0.01 rad under the arm's weight
       (~8 mm at the tool). The held object's weight is not compensated.
@@ -66,6 +73,8 @@ class PhysicsConfig:
     object_condim: int = 3
     density: float = 800.0
     min_mass: float = 0.01
+    mjx_max_geom_pairs: int = -1
+    mjx_max_contact_points: int = -1
     gravcomp: bool = True
 
     def __post_init__(self):
@@ -75,6 +84,10 @@ class PhysicsConfig:
             raise InputError(f"physics: cone must be elliptic or pyramidal, got {self.cone!r}")
         if self.density <= 0 or self.impratio < 1:
             raise InputError("physics: need density > 0 and impratio >= 1")
+        for name in ("mjx_max_geom_pairs", "mjx_max_contact_points"):
+            cap = getattr(self, name)
+            if cap != -1 and cap < 1:
+                raise InputError(f"physics: {name} must be -1 (no cap) or >= 1, got {cap}")
 
 
 @dataclass(frozen=True)

@@ -151,6 +151,10 @@ def _set_options(spec: mujoco.MjSpec, cfg: SimConfig) -> None:
     opt.ls_iterations = ph.ls_iterations
     # No silent reset of a diverged state by the C engine: NaNs must reach the outcome check.
     opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+    for name in ("max_geom_pairs", "max_contact_points"):  # MJX's caps; C ignores them
+        cap = getattr(ph, f"mjx_{name}")
+        if cap > -1:
+            spec.add_numeric(name=name, data=[float(cap)])
 
 
 def _capsule_along(points: np.ndarray, c: np.ndarray, axis: np.ndarray):
