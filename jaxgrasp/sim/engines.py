@@ -167,11 +167,12 @@ def early_exit_linesearch(enabled: bool = True):
 
     MJX runs its line search as a scan of `ls_iterations` steps (a `lax.cond` per step, so
     that it can be differentiated); under vmap every world then evaluates every step, while
-    the worlds of a grasp need 4-8 on average (25 at the 99th percentile, mostly where the
-    bracket shrinks to float32 resolution). A while_loop runs as many steps as the slowest
-    world of the batch; each world's steps are the same, so the rollout's bits are the same
-    (tested). Nothing here differentiates through the simulation. Only the tracing inside
-    the block is affected; if MJX's private helper moves, MJX's own line search is used.
+    the worlds of a grasp need 4-8 on average and 24-26 at the 99th percentile (about the
+    halvings that take a bracket to float32 resolution). A while_loop runs as many steps
+    as the slowest world of the batch; each world's steps are the same, so the rollout's
+    bits are the same (tested). Nothing here differentiates through the simulation. Only
+    the tracing inside the block is affected; if MJX's private helper moves, MJX's own line
+    search is used.
     """
     from mujoco.mjx._src import solver
 
