@@ -142,18 +142,18 @@ def main() -> None:
           "| trials/min | invalid | ratio to c |")  # fmt: skip
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     c_rate = {r[0]: r[3] * a.steps / r[5] for r in rows if r[2] == "c"}
-    own = {(r[0], r[3]): r[5] for r in rows if r[2] == "jax (mjx ls)"}
+    by_ls = {ls: {(r[0], r[3]): r[5] for r in rows if r[2] == f"jax ({ls} ls)"}
+             for ls in ("early", "mjx")}  # fmt: skip
     for name, hulls, impl, n, comp, run, bad, _ in rows:
         rate = n * a.steps / run
         tpm = 60 * n / GRASPS_PER_TRIAL / (run * STEPS_PER_GRASP / a.steps)
         ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
         print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
               f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
-    for (name, n), t_own in own.items():
-        early = [r[5] for r in rows if r[:1] == (name,) and r[2] == "jax (early ls)" and r[3] == n]
-        if early:
+    for (name, n), t_own in by_ls["mjx"].items():
+        if (name, n) in by_ls["early"]:
             print(f"\n{name}, {n} worlds: MJX's own line search / early exit = "
-                  f"{t_own / early[0]:.2f}x run time")  # fmt: skip
+                  f"{t_own / by_ls['early'][name, n]:.2f}x run time")  # fmt: skip
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
 

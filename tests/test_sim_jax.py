@@ -44,6 +44,9 @@ def test_jax_and_c_give_the_same_outcome(menagerie_root):
 def test_early_exit_linesearch_gives_mjx_own_bits(menagerie_root):
     """MJX's solver traced with the early-exit line search steps the same states, bit for
     bit, as with MJX's own fixed-length one (worlds in contact: the box pinched and lifted)."""
+    import jax
+    from mujoco import mjx
+
     from jaxgrasp.sim import engines
     from jaxgrasp.sim.arm import plan_grasps
     from jaxgrasp.sim.phases import grasp_controls
@@ -61,9 +64,6 @@ def test_early_exit_linesearch_gives_mjx_own_bits(menagerie_root):
     start = ctrl.shape[1] - 40  # into the lift: pads, object and table in contact
     mid = engines.rollout(scene, q0, np.zeros((2, scene.model.nv)), ctrl[:, :start], [start])
     qp, qv, c = mid.qpos[:, 0], mid.qvel[:, 0], ctrl[:, start : start + 12]
-
-    import jax
-    from mujoco import mjx
 
     mx = engines._mjx_model(scene, "jax")
     own = str(jax.make_jaxpr(lambda d: mjx.step(mx, d))(mjx.make_data(mx)))

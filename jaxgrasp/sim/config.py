@@ -14,6 +14,9 @@ from jaxgrasp.errors import InputError
 IMPLS = ("c", "jax", "warp")
 
 
+MJX_CAPS = ("max_geom_pairs", "max_contact_points")  # MJX's numerics; PhysicsConfig.mjx_*
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """Simulation options and contact parameters (MuJoCo units: m, s, kg).
@@ -84,10 +87,10 @@ class PhysicsConfig:
             raise InputError(f"physics: cone must be elliptic or pyramidal, got {self.cone!r}")
         if self.density <= 0 or self.impratio < 1:
             raise InputError("physics: need density > 0 and impratio >= 1")
-        for name in ("mjx_max_geom_pairs", "mjx_max_contact_points"):
-            cap = getattr(self, name)
+        for name in MJX_CAPS:
+            cap = getattr(self, f"mjx_{name}")
             if cap != -1 and cap < 1:
-                raise InputError(f"physics: {name} must be -1 (no cap) or >= 1, got {cap}")
+                raise InputError(f"physics: mjx_{name} must be -1 (no cap) or >= 1, got {cap}")
 
 
 @dataclass(frozen=True)

@@ -109,7 +109,8 @@ def _mjx_model(scene: Scene, impl: str):
 @functools.lru_cache(maxsize=8)
 def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: str = "early"):
     """A jitted (qpos0 (N, nq), qvel0 (N, nv), controls (N, T, nu)) -> (qpos (N, R, nq),
-    qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps."""
+    qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps, traced (at its first
+    call for each shape) with the `linesearch` of `rollout`."""
     import jax
     import jax.numpy as jnp
 
@@ -146,7 +147,14 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: 
         (_, bad, (qb, vb)), _ = jax.lax.scan(step, (d, jnp.array(False), buf), (controls, steps))
         return qb, vb, bad
 
-    return jax.jit(jax.vmap(one))
+    jitted = jax.jit(jax.vmap(one))
+    early = impl == "jax" and linesearch == "early"
+
+    def run(qpos0, qvel0, controls):
+        with early_exit_linesearch(early):  # jit traces inside the call, not before it
+            return jitted(qpos0, qvel0, controls)
+
+    return run
 
 
 def _while_loop(cond_fun, body_fun, init_val, max_iter):
@@ -191,12 +199,11 @@ def _rollout_mjx(scene: Scene, qpos0, qvel0, controls, record, impl, linesearch)
     import jax.numpy as jnp
 
     run = _mjx_runner(scene, impl, tuple(int(r) for r in record), linesearch)
-    with early_exit_linesearch(impl == "jax" and linesearch == "early"):  # traced at 1st call
-        qpos, qvel, bad = run(
-            jnp.asarray(qpos0, jnp.float32),
-            jnp.asarray(qvel0, jnp.float32),
-            jnp.asarray(controls, jnp.float32),
-        )
+    qpos, qvel, bad = run(
+        jnp.asarray(qpos0, jnp.float32),
+        jnp.asarray(qvel0, jnp.float32),
+        jnp.asarray(controls, jnp.float32),
+    )
     return Rollout(np.asarray(qpos, np.float64), np.asarray(qvel, np.float64), np.asarray(bad))
 
 

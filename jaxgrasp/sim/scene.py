@@ -34,7 +34,7 @@ import numpy as np
 
 from jaxgrasp.errors import InputError
 from jaxgrasp.sim import kinematics as kin
-from jaxgrasp.sim.config import SimConfig
+from jaxgrasp.sim.config import MJX_CAPS, SimConfig
 from jaxgrasp.sim.objects import SimObject
 
 ARM_ROBOT, ARM_MODEL = "kinova_gen3", "gen3"
@@ -151,7 +151,7 @@ def _set_options(spec: mujoco.MjSpec, cfg: SimConfig) -> None:
     opt.ls_iterations = ph.ls_iterations
     # No silent reset of a diverged state by the C engine: NaNs must reach the outcome check.
     opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
-    for name in ("max_geom_pairs", "max_contact_points"):  # MJX's caps; C ignores them
+    for name in MJX_CAPS:  # MJX's contact caps; the C engine ignores them
         cap = getattr(ph, f"mjx_{name}")
         if cap > -1:
             spec.add_numeric(name=name, data=[float(cap)])
