@@ -19,6 +19,14 @@ scene: arm capsules, the 2F-85's boxes and pads, the table and every hull of the
 --linesearch early mjx times MJX's solver both with its line search stopped once every
 world has converged (the default, `engines.early_exit_linesearch`: the same states) and
 with MJX's own fixed-length scan of ls_iterations steps, on the same worlds.
+--sweep times the simulation half of Table I instead (eval/table1.py's execution stage):
+for each object, --sweep-trials settled placements x --sweep-grasps grasps each (6 methods x
+5 ranks = 30 by default; here the top grasp and perturbed copies of it), executed by
+`trials.execute_grasps` (IK, 2600 steps, outcome classification) with every --impl given,
+one after the other on the same grasps; setup (scene, settling), compile and run are all
+inside the wall time, which is what a fresh sweep costs. Target (issue brief): the whole
+sweep (10 objects x 10 trials x 30 grasps) under 3 minutes on one H100, compile included.
+
 --c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
 the same run, so the ratio is measured side by side. Target (issue brief): >= 300 k
 env-steps/s at 4096 worlds with a YCB object on an H100.
@@ -31,6 +39,7 @@ import datetime
 import os
 import statistics
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -76,6 +85,86 @@ def make_worlds(scene, n: int, placements: int, seed: int):
     return qpos0, ctrl, [sch.ends[p] for p in PHASES], float(plan.reachable.mean())
 
 
+def sweep_grasps(scene, obj7, per: int, rng) -> np.ndarray:
+    """(B, per, 4, 4): each placement's top grasp, then copies moved up to 3 cm along the
+    closing axis, turned up to 0.5 rad about the vertical and lowered up to 2 cm."""
+    out = np.zeros((len(obj7), per, 4, 4))
+    for b, q in enumerate(obj7):
+        T = top_grasp(scene, q)
+        for g in range(per):
+            G = T.copy()
+            if g:
+                yaw = rng.uniform(-0.5, 0.5)
+                c, s = np.cos(yaw), np.sin(yaw)
+                G[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ T[:3, :3]
+                G[:3, 3] += T[:3, 1] * rng.uniform(-0.03, 0.03) - [0, 0, rng.uniform(0, 0.02)]
+            out[b, g] = G
+    return out
+
+
+def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
+    """Wall time of the Table I execution stage per object and impl, compile included.
+
+    impl "c" skips the grasps that the plan refuses (unreachable, or touching at the
+    pre-grasp) and "jax" pads them with a still arm (fixed shapes), as in eval/table1.py."""
+    import jax
+    import mujoco
+
+    from jaxgrasp.sim.scene import scene_for
+    from jaxgrasp.sim.trials import execute_grasps, random_placement, settle
+
+    rows = []
+    t_all = {impl: 0.0 for impl in impls}
+    for name in objects:
+        t = time.perf_counter()
+        scene = scene_for(name)
+        rng = np.random.default_rng(seed)
+        placed = np.stack([random_placement(scene, rng) for _ in range(trials)])
+        obj7, bad = settle(scene, placed, "c")
+        grasps = sweep_grasps(scene, obj7, per, rng)
+        setup = time.perf_counter() - t
+        for impl in impls:
+            t = time.perf_counter()
+            ex = execute_grasps(scene, obj7, grasps, None, impl, settle_invalid=bad)
+            wall = time.perf_counter() - t
+            t_all[impl] += wall + setup
+            o = ex.outcomes
+            rows.append(
+                (
+                    name,
+                    len(scene.obj.hulls),
+                    impl,
+                    trials * per,
+                    setup,
+                    wall,
+                    ex.seconds.get("rollout", float("nan")),
+                    float(o.success.mean()),
+                )
+            )
+            causes = dict(Counter(o.cause[~o.success].astype(str).tolist()))
+            print(
+                f"  {name} {impl}: setup {setup:.1f} s, execution {wall:.1f} s, "
+                f"success {o.success.mean():.0%}, failures {causes}",
+                flush=True,
+            )
+    dev = jax.devices()[0].device_kind
+    print(f"\nTable I execution sweep: {len(objects)} objects x {trials} trials x {per} grasps "
+          f"of {STEPS_PER_GRASP} steps; jax on {dev}, c on {os.cpu_count()} CPU threads; "
+          f"MuJoCo {mujoco.__version__}, JAX {jax.__version__}; "
+          f"{datetime.date.today().isoformat()}\n")  # fmt: skip
+    print("| object | hulls | impl | grasps | setup (s) | execution (s) | of which rollout (s) "
+          "| success |")  # fmt: skip
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for name, hulls, impl, n, setup, wall, roll, succ in rows:
+        print(f"| {name} | {hulls} | {impl} | {n} | {setup:.1f} | {wall:.1f} | {roll:.1f} "
+              f"| {succ:.0%} |")  # fmt: skip
+    for impl, total in t_all.items():
+        print(f"\nwhole sweep, impl {impl}: {total:.0f} s ({total / 60:.1f} min) including setup")
+    if len(t_all) == 2:
+        (i1, a), (i2, b) = t_all.items()
+        print(f"impl {i2} took {b / a:.2f}x the wall time of impl {i1}")
+
+
 def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
                  linesearch: str = "early"):  # fmt: skip
     from jaxgrasp.sim import engines
@@ -93,9 +182,14 @@ def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--objects", nargs="+", default=["025_mug", "003_cracker_box"])
+    p.add_argument(
+        "--objects",
+        nargs="+",
+        default=None,
+        help="default: 025_mug 003_cracker_box; with --sweep, the paper's 10",
+    )
     p.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096])
-    p.add_argument("--impl", default="jax", choices=["jax", "warp", "c"])
+    p.add_argument("--impl", nargs="+", default=["jax"], choices=["jax", "warp", "c"])
     p.add_argument("--steps", type=int, default=STEPS_PER_GRASP,
                    help="steps of each grasp's controls to time (default: all 2600)")  # fmt: skip
     p.add_argument("--c-worlds", type=int, default=0,
@@ -106,7 +200,23 @@ def main() -> None:
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sweep", action="store_true",
+                   help="time Table I's execution stage (see above); --impl takes several "
+                        "values here, and --objects defaults to the paper's 10")  # fmt: skip
+    p.add_argument("--sweep-trials", type=int, default=10)
+    p.add_argument("--sweep-grasps", type=int, default=30, help="grasps per trial")
     a = p.parse_args()
+    a.objects_given = a.objects is not None
+    a.objects = a.objects or ["025_mug", "003_cracker_box"]
+    if a.sweep:
+        from jaxgrasp.data.ycb import PAPER_OBJECTS
+
+        objects = a.objects if a.objects_given else list(PAPER_OBJECTS)
+        sweep(objects, a.sweep_trials, a.sweep_grasps, a.impl, a.seed)
+        return
+    if len(a.impl) != 1:
+        p.error("--impl takes several values only with --sweep")
+    a.impl = a.impl[0]
     if not 1 <= a.steps <= STEPS_PER_GRASP:
         p.error(f"--steps must be in 1..{STEPS_PER_GRASP}")
 
