@@ -16,6 +16,9 @@ Rows:
   Algorithm 1   `rescore.rescore` (the public call: input checks, then the jitted masked
                 reduction) and `rescore.rescore_arrays` (the jitted reduction alone) for each
                 --grasps count against the whole cloud.
+  --image-batch N...  the gpd whole stage again with N grasp images per lax.map step (0: a
+                whole chunk in one vmap) instead of `pipeline.GPD_IMAGE_BATCH`'s default
+                for this backend (CPU 32, else a whole chunk), side by side.
 Compile time = first call minus the median of the next --repeats calls (trace + XLA compile of
 every shape the call meets); run time = that median, each call ended by block_until_ready.
 On a shared CPU each row first waits (up to --max-wait-s) until other jobs use at most
@@ -139,6 +142,33 @@ def stage_rows(points, std, scorers, config, timer, seed):
     return rows
 
 
+def image_batch_rows(points, std, batches, config, timer, seed):
+    """The gpd whole stage with each number of grasp images per lax.map step (0: all)."""
+    from jaxgrasp.grasp import pipeline
+
+    backend, rows = jax.default_backend(), []
+    default = pipeline.GPD_IMAGE_BATCH.get(backend)
+    try:
+        model = load_scorer("gpd")
+    except InputError as e:
+        return [("gpd image batches: skipped", None, float("nan"), float("nan"), str(e))]
+    try:
+        for b in batches:
+            pipeline.GPD_IMAGE_BATCH[backend] = b or None
+            whole = partial(detect_grasps, points, std, scorer="gpd", seed=seed,
+                            scorer_weights=model, candidate_config=config)  # fmt: skip
+            times, _ = timer(whole)
+            label = "a whole chunk" if not b else f"{b} per step"
+            rows.append((f"whole stage (gpd), images {label}", DEFAULT_NUM, *times,
+                         f"default here: {default or 'a whole chunk'}"))  # fmt: skip
+    finally:
+        if default is None:
+            pipeline.GPD_IMAGE_BATCH.pop(backend, None)
+        else:
+            pipeline.GPD_IMAGE_BATCH[backend] = default
+    return rows
+
+
 def rescore_rows(points, std, grasp_counts, timer, seed):
     """Rows for Algorithm 1 alone: the public `rescore` and the jitted `rescore_arrays`."""
     rows, w_u = [], default_w_u("gpd")
@@ -191,6 +221,8 @@ def main() -> None:
         default=120.0,
         help="longest wait for that before timing anyway, on a CPU (default 120)",
     )
+    p.add_argument("--image-batch", type=int, nargs="*", default=[],
+                   help="the gpd stage again with these image batches (0: a chunk)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     if a.repeats < 1 or a.points < 16 or a.samples < 1 or min(a.grasps) < 1:
@@ -202,6 +234,8 @@ def main() -> None:
     timer = Timer(a.repeats, a.max_busy, a.max_wait_s if dev.platform == "cpu" else 0.0)
     load = os.getloadavg()
     rows = stage_rows(points, std, a.scorers, config, timer, a.seed)
+    if a.image_batch:
+        rows += image_batch_rows(points, std, a.image_batch, config, timer, a.seed)
     rows += rescore_rows(points, std, a.grasps, timer, a.seed)
     busy_after = cpu_busy()
     print(f"grasp stage on `{a.object}`, {a.points} points; {dev.platform}: {dev.device_kind}; "

@@ -179,6 +179,12 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     for chunk in (1, 2, None):
         chunked = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk)
         np.testing.assert_array_equal(np.asarray(chunked), batch)
+    # A whole chunk in one vmap, as accelerators run it (pipeline.GPD_IMAGE_BATCH), in the
+    # per-pixel order they use: the same bits.
+    for chunk in (2, None):
+        wide = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk, batch_size=None,
+                           order="pixels")  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(wide), batch)
     assert hand_images(pts, nrm, mask, sh, sh_mask, *(h[:0] for h in hands)).shape == (
         0, 60, 60, 15)  # fmt: skip
     # Both evaluation orders of the per-pixel running updates give the same bits.

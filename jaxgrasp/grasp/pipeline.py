@@ -104,7 +104,12 @@ DEFAULT_WEIGHTS = {
 }
 _MIN_BUCKET = 16  # smallest padded count of scored candidates / shadow points
 _BUCKET_STEP = 1024  # above this, padded counts are multiples of it
-_GPD_IMAGE_BATCH = 32  # grasp images per lax.map step: ~40 B x points x batch of memory
+# GPD grasp images per lax.map step, by JAX backend; a backend not listed images each chunk
+# of `gpd_image.HAND_CHUNK` hands in one vmap. A step needs about 40 B x points x batch of
+# memory. On a CPU wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with
+# 128 or 512); on a GPU each step is a loop of small kernels, so fewer, wider steps launch
+# fewer kernels for the same work. The images are the same bits at any batch.
+GPD_IMAGE_BATCH: dict[str, int] = {"cpu": 32}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,7 +254,7 @@ def _score_gpd(model, points, normals, mask, cands, idx, camera, key):
     shadow, shadow_mask = _gpd_shadow_points(np.asarray(points)[mask], camera, key)
     hands = (cands.rotations[idx], cands.samples[idx], cands.bottoms[idx], cands.centers[idx])
     images = hand_images(points, normals, mask, shadow, shadow_mask, *hands,
-                         batch_size=_GPD_IMAGE_BATCH)  # fmt: skip
+                         batch_size=GPD_IMAGE_BATCH.get(jax.default_backend()))  # fmt: skip
     return gpd_score(model, images)
 
 
