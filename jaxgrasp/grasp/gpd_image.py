@@ -571,19 +571,19 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     (or shadow's) padded size and one rounded count, a few programs serve any number of
     hands and views.
     batch_size: hands per lax.map step inside a chunk (memory: about 40 B per point per
-    hand); None: the whole chunk in one vmap, and the volume counts of all hands at once.
+    hand); None: the whole chunk in one vmap, the volume counts a chunk at a time too.
     """
     if shadow_mean not in SHADOW_MEANS:
         raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
     order = _order(order)
     hands = tuple(jnp.asarray(h) for h in (rots, samples, bottoms, centers))
     g, size = int(hands[0].shape[0]), geom.image_size
-    count_batch = 64 if batch_size is not None else max(g, 1)
+    chunk = max(1, int(HAND_CHUNK if chunk is None else chunk))  # fewer hands: one padded chunk
+    count_batch = 64 if batch_size is not None else max(min(g, chunk), 1)
     n_pts, n_sh = (np.asarray(c) for c in volume_counts(points, mask, shadow, shadow_mask, *hands,
                                                         batch_size=count_batch))  # fmt: skip
     if g == 0:
         return jnp.zeros((0, size, size, 5 * NUM_PROJECTIONS), jnp.uint8)
-    chunk = max(1, int(HAND_CHUNK if chunk is None else chunk))  # fewer hands: one padded chunk
     batch = min(chunk, g) if batch_size is None else min(batch_size, chunk, g)
     pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
     sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
