@@ -17,8 +17,8 @@ Rows:
                 reduction) and `rescore.rescore_arrays` (the jitted reduction alone) for each
                 --grasps count against the whole cloud.
   --image-batch N...  the gpd whole stage again with N grasp images per lax.map step (0: a
-                whole chunk in one vmap) instead of `pipeline.GPD_IMAGE_BATCH`'s default
-                for this backend (CPU 32, else a whole chunk), side by side.
+                whole chunk in one vmap; CandidateConfig.image_batch) instead of the
+                backend's default (`pipeline.GPD_IMAGE_BATCH`: CPU 32, else a whole chunk).
 Compile time = first call minus the median of the next --repeats calls (trace + XLA compile of
 every shape the call meets); run time = that median, each call ended by block_until_ready.
 On a shared CPU each row first waits (up to --max-wait-s) until other jobs use at most
@@ -52,6 +52,7 @@ from jaxgrasp.grasp.pipeline import (
     DETECTION_CONFIG,
     detect_grasps,
     load_scorer,
+    resolve_image_batch,
     score_candidates,
 )
 from jaxgrasp.grasp.rescore import default_w_u, rescore, rescore_arrays
@@ -143,29 +144,21 @@ def stage_rows(points, std, scorers, config, timer, seed):
 
 
 def image_batch_rows(points, std, batches, config, timer, seed):
-    """The gpd whole stage with each number of grasp images per lax.map step (0: all)."""
-    from jaxgrasp.grasp import pipeline
-
-    backend, rows = jax.default_backend(), []
-    default = pipeline.GPD_IMAGE_BATCH.get(backend)
+    """The gpd whole stage with each number of grasp images per lax.map step (0: a chunk)."""
+    default = resolve_image_batch(config.image_batch)
     try:
         model = load_scorer("gpd")
     except InputError as e:
         return [("gpd image batches: skipped", None, float("nan"), float("nan"), str(e))]
-    try:
-        for b in batches:
-            pipeline.GPD_IMAGE_BATCH[backend] = b or None
-            whole = partial(detect_grasps, points, std, scorer="gpd", seed=seed,
-                            scorer_weights=model, candidate_config=config)  # fmt: skip
-            times, _ = timer(whole)
-            label = "a whole chunk" if not b else f"{b} per step"
-            rows.append((f"whole stage (gpd), images {label}", DEFAULT_NUM, *times,
-                         f"default here: {default or 'a whole chunk'}"))  # fmt: skip
-    finally:
-        if default is None:
-            pipeline.GPD_IMAGE_BATCH.pop(backend, None)
-        else:
-            pipeline.GPD_IMAGE_BATCH[backend] = default
+    rows = []
+    for b in batches:
+        cfg = dataclasses.replace(config, image_batch=b or None)
+        whole = partial(detect_grasps, points, std, scorer="gpd", seed=seed,
+                        scorer_weights=model, candidate_config=cfg)  # fmt: skip
+        times, _ = timer(whole)
+        label = "a whole chunk" if not b else f"{b} per step"
+        rows.append((f"whole stage (gpd), images {label}", DEFAULT_NUM, *times,
+                     f"default here: {default or 'a whole chunk'}"))  # fmt: skip
     return rows
 
 

@@ -338,6 +338,9 @@ def test_bad_clouds_raise_input_error():
         C.grasp_candidates(pts * 1000)
     with pytest.raises(InputError, match="sampling"):
         C.CandidateConfig(sampling="grid")
+    for bad in (0, "all", 2.5):
+        with pytest.raises(InputError, match="image_batch"):
+            C.CandidateConfig(image_batch=bad)
 
 
 def test_sampling_and_local_frames():

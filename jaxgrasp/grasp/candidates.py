@@ -81,6 +81,9 @@ class CandidateConfig:
     normals_radius: float | None = None
     max_neighbors: int | None = None  # hand-search points per sample; None = all N (exact)
     sample_batch: int | None = 64  # samples per lax.map step (bounds memory); None = all at once
+    # GPD grasp images per lax.map step (scorer "gpd"; ~40 B x points x batch of memory);
+    # None: a whole chunk of hands in one vmap; "auto": pipeline.GPD_IMAGE_BATCH's for the backend
+    image_batch: int | None | str = "auto"
 
     def __post_init__(self):
         if self.sampling not in ("fps", "random"):
@@ -92,6 +95,11 @@ class CandidateConfig:
                 raise InputError(f"CandidateConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.num_finger_placements < 2:
             raise InputError("CandidateConfig.num_finger_placements must be >= 2")
+        ib = self.image_batch
+        if not (ib is None or ib == "auto" or (isinstance(ib, int) and ib >= 1)):
+            raise InputError(
+                f"CandidateConfig.image_batch must be >= 1, None or 'auto', got {ib!r}"
+            )
         if self.max_neighbors is not None and self.max_neighbors < 1:
             raise InputError("CandidateConfig.max_neighbors must be >= 1 or None")
         if self.normals_radius is not None and not self.normals_radius > 0:

@@ -32,6 +32,7 @@ import dataclasses
 import os
 from functools import partial
 from pathlib import Path
+from types import MappingProxyType
 
 import jax
 import jax.numpy as jnp
@@ -104,12 +105,12 @@ DEFAULT_WEIGHTS = {
 }
 _MIN_BUCKET = 16  # smallest padded count of scored candidates / shadow points
 _BUCKET_STEP = 1024  # above this, padded counts are multiples of it
-# GPD grasp images per lax.map step, by JAX backend; a backend not listed images each chunk
-# of `gpd_image.HAND_CHUNK` hands in one vmap. A step needs about 40 B x points x batch of
-# memory. On a CPU wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with
-# 128 or 512); on a GPU each step is a loop of small kernels, so fewer, wider steps launch
-# fewer kernels for the same work. The images are the same bits at any batch.
-GPD_IMAGE_BATCH: dict[str, int] = {"cpu": 32}
+# GPD grasp images per lax.map step by JAX backend (CandidateConfig.image_batch "auto"); a
+# backend not listed images each chunk of `gpd_image.HAND_CHUNK` hands in one vmap. On a CPU
+# wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with 128 or 512); on a
+# GPU each step is a loop of small kernels, so fewer, wider steps launch fewer kernels for
+# the same work. The images are the same bits at any batch.
+GPD_IMAGE_BATCH = MappingProxyType({"cpu": 32})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,14 +248,19 @@ def _gpd_shadow_points(points, camera, key) -> tuple[np.ndarray, np.ndarray]:
     return out, np.arange(size) < len(shadow)
 
 
-def _score_gpd(model, points, normals, mask, cands, idx, camera, key):
+def resolve_image_batch(setting) -> int | None:
+    """CandidateConfig.image_batch resolved for the default backend."""
+    return GPD_IMAGE_BATCH.get(jax.default_backend()) if setting == "auto" else setting
+
+
+def _score_gpd(model, points, normals, mask, cands, idx, camera, key, image_batch):
     from jaxgrasp.grasp.gpd_image import hand_images
     from jaxgrasp.grasp.gpd_net import gpd_score
 
     shadow, shadow_mask = _gpd_shadow_points(np.asarray(points)[mask], camera, key)
     hands = (cands.rotations[idx], cands.samples[idx], cands.bottoms[idx], cands.centers[idx])
     images = hand_images(points, normals, mask, shadow, shadow_mask, *hands,
-                         batch_size=GPD_IMAGE_BATCH.get(jax.default_backend()))  # fmt: skip
+                         batch_size=resolve_image_batch(image_batch))  # fmt: skip
     return gpd_score(model, images)
 
 
@@ -269,12 +275,13 @@ def _score_pointnet(model, points, mask, poses, geom: HandGeometry, key):
     return score(model, crops, enough), enough
 
 
-def score_candidates(scorer, model, points, normals, cands, key, camera=None, mask=None):
+def score_candidates(scorer, model, points, normals, cands, key, camera=None, mask=None,
+                     image_batch="auto"):  # fmt: skip
     """Scores (C,) float32 of every candidate slot and which are scored (C,) bool.
 
     Only valid candidates are scored (in one bucket of padded size); the others, and those
     a scorer rejects (pointnet: too few points), get -inf and False. mask (N,): False for
-    padding points (None: all points are real).
+    padding points (None: all points are real). image_batch: see CandidateConfig.
     """
     mask = np.ones(points.shape[0], bool) if mask is None else np.asarray(mask, bool)
     valid = np.asarray(cands.valid)
@@ -287,7 +294,8 @@ def score_candidates(scorer, model, points, normals, cands, key, camera=None, ma
     if scorer == "antipodal":
         s, good = antipodal_quality_poses(points, normals, mask, poses, slot, cands.geom), slot
     elif scorer == "gpd":
-        s, good = _score_gpd(model, points, normals, mask, cands, idx, camera, key), slot
+        s = _score_gpd(model, points, normals, mask, cands, idx, camera, key, image_batch)
+        good = slot
     else:
         s, good = _score_pointnet(model, points, mask, poses, cands.geom, key)
     s, good = np.asarray(s, np.float32)[: len(real)], np.asarray(good, bool)[: len(real)]
@@ -456,7 +464,8 @@ def detect_grasps(
         filters[TABLE_FILTER] = int(np.sum(valid & ~above))
         removed = {**cands.removed, TABLE_FILTER: jnp.int32(filters[TABLE_FILTER])}
         cands = dataclasses.replace(cands, valid=jnp.asarray(valid & above), removed=removed)
-    scores, ok = score_candidates(scorer, model, pts, normals, cands, k_score, cam, mask)
+    scores, ok = score_candidates(scorer, model, pts, normals, cands, k_score, cam, mask,
+                                  cfg.image_batch)  # fmt: skip
     if scorer == "pointnet":
         filters[POINTNET_FILTER] = int(np.sum(np.asarray(cands.valid) & ~ok))
     message = explain(cands)
