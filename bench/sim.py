@@ -21,10 +21,11 @@ world has converged (the default, `engines.early_exit_linesearch`: the same stat
 with MJX's own fixed-length scan of ls_iterations steps, on the same worlds.
 --sweep times the simulation half of Table I instead (eval/table1.py's execution stage):
 for each object, --sweep-trials settled placements x --sweep-grasps grasps each (6 methods x
-5 ranks = 30 by default; here the top grasp and perturbed copies of it), executed by
+5 ranks = 30 by default; here antipodal candidates on the object's mesh that the planner
+accepts, as Table I executes only those: `sweep_grasps`), executed by
 `trials.execute_grasps` (IK, 2600 steps, outcome classification) with every --impl given,
-one after the other on the same grasps; setup (scene, settling), compile and run are all
-inside the wall time, which is what a fresh sweep costs. Target (issue brief): the whole
+one after the other on the same grasps; setup (scene, settling, candidates), compile and
+run are all inside the wall time, which is what a fresh sweep costs. Target (issue brief): the whole
 sweep (10 objects x 10 trials x 30 grasps) under 3 minutes on one H100, compile included.
 
 --c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
@@ -85,21 +86,29 @@ def make_worlds(scene, n: int, placements: int, seed: int):
     return qpos0, ctrl, [sch.ends[p] for p in PHASES], float(plan.reachable.mean())
 
 
-def sweep_grasps(scene, obj7, per: int, rng) -> np.ndarray:
-    """(B, per, 4, 4): each placement's top grasp, then copies moved up to 3 cm along the
-    closing axis, turned up to 0.5 rad about the vertical and lowered up to 2 cm."""
-    out = np.zeros((len(obj7), per, 4, 4))
+SWEEP_CANDIDATES = 200  # antipodal candidates per object for --sweep, best first
+
+
+def sweep_grasps(scene, obj7, per: int, seed: int) -> tuple[np.ndarray, float]:
+    """(B, per, 4, 4) world-frame grasps that the planner accepts (`trials.feasible_grasps`),
+    as Table I executes them: antipodal candidates on the object's surface (`detect_grasps`
+    on 4096 points of its mesh, best first), moved with each placement, the first `per`
+    feasible ones (repeated when fewer; with none, the top grasp, refused like a real one).
+    Also the share of candidates that were feasible."""
+    from jaxgrasp.data.views import complete_cloud
+    from jaxgrasp.grasp.pipeline import detect_grasps
+    from jaxgrasp.sim.trials import feasible_grasps, object_pose
+
+    cloud = complete_cloud(scene.obj.mesh, 4096).astype(np.float32)
+    cands = detect_grasps(cloud, scorer="antipodal", num=SWEEP_CANDIDATES, seed=seed).poses
+    out, shares = np.zeros((len(obj7), per, 4, 4)), []
     for b, q in enumerate(obj7):
-        T = top_grasp(scene, q)
-        for g in range(per):
-            G = T.copy()
-            if g:
-                yaw = rng.uniform(-0.5, 0.5)
-                c, s = np.cos(yaw), np.sin(yaw)
-                G[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ T[:3, :3]
-                G[:3, 3] += T[:3, 1] * rng.uniform(-0.03, 0.03) - [0, 0, rng.uniform(0, 0.02)]
-            out[b, g] = G
-    return out
+        world = object_pose(q) @ cands
+        ok, _ = feasible_grasps(scene, np.repeat(q[None], len(world), axis=0), world)
+        shares.append(ok.mean() if len(ok) else 0.0)
+        pick = world[ok][:per] if ok.any() else top_grasp(scene, q)[None]
+        out[b] = pick[np.resize(np.arange(len(pick)), per)]
+    return out, float(np.mean(shares))
 
 
 def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
@@ -118,10 +127,10 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
     for name in objects:
         t = time.perf_counter()
         scene = scene_for(name)
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(seed)  # placements only; candidates draw from `seed`
         placed = np.stack([random_placement(scene, rng) for _ in range(trials)])
         obj7, bad = settle(scene, placed, "c")
-        grasps = sweep_grasps(scene, obj7, per, rng)
+        grasps, feasible = sweep_grasps(scene, obj7, per, seed)
         setup = time.perf_counter() - t
         for impl in impls:
             t = time.perf_counter()
@@ -129,18 +138,9 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
             wall = time.perf_counter() - t
             t_all[impl] += wall + setup
             o = ex.outcomes
-            rows.append(
-                (
-                    name,
-                    len(scene.obj.hulls),
-                    impl,
-                    trials * per,
-                    setup,
-                    wall,
-                    ex.seconds.get("rollout", float("nan")),
-                    float(o.success.mean()),
-                )
-            )
+            roll = ex.seconds.get("rollout", float("nan"))
+            rows.append((name, len(scene.obj.hulls), impl, trials * per, feasible, setup, wall,
+                         roll, float(o.success.mean())))  # fmt: skip
             causes = dict(Counter(o.cause[~o.success].astype(str).tolist()))
             print(
                 f"  {name} {impl}: setup {setup:.1f} s, execution {wall:.1f} s, "
@@ -152,12 +152,12 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
           f"of {STEPS_PER_GRASP} steps; jax on {dev}, c on {os.cpu_count()} CPU threads; "
           f"MuJoCo {mujoco.__version__}, JAX {jax.__version__}; "
           f"{datetime.date.today().isoformat()}\n")  # fmt: skip
-    print("| object | hulls | impl | grasps | setup (s) | execution (s) | of which rollout (s) "
-          "| success |")  # fmt: skip
-    print("|---|---:|---|---:|---:|---:|---:|---:|")
-    for name, hulls, impl, n, setup, wall, roll, succ in rows:
-        print(f"| {name} | {hulls} | {impl} | {n} | {setup:.1f} | {wall:.1f} | {roll:.1f} "
-              f"| {succ:.0%} |")  # fmt: skip
+    print("| object | hulls | impl | grasps | feasible candidates | setup (s) | execution (s) "
+          "| of which rollout (s) | success |")  # fmt: skip
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
+    for name, hulls, impl, n, feas, setup, wall, roll, succ in rows:
+        print(f"| {name} | {hulls} | {impl} | {n} | {feas:.0%} | {setup:.1f} | {wall:.1f} "
+              f"| {roll:.1f} | {succ:.0%} |")  # fmt: skip
     for impl, total in t_all.items():
         print(f"\nwhole sweep, impl {impl}: {total:.0f} s ({total / 60:.1f} min) including setup")
     if len(t_all) == 2:
