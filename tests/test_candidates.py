@@ -338,7 +338,7 @@ def test_bad_clouds_raise_input_error():
         C.grasp_candidates(pts * 1000)
     with pytest.raises(InputError, match="sampling"):
         C.CandidateConfig(sampling="grid")
-    for bad in (0, "all", 2.5):
+    for bad in (0, "all", 2.5, True):
         with pytest.raises(InputError, match="image_batch"):
             C.CandidateConfig(image_batch=bad)
 

@@ -82,7 +82,7 @@ class CandidateConfig:
     max_neighbors: int | None = None  # hand-search points per sample; None = all N (exact)
     sample_batch: int | None = 64  # samples per lax.map step (bounds memory); None = all at once
     # GPD grasp images per lax.map step (scorer "gpd"; ~40 B x points x batch of memory);
-    # None: a whole chunk of hands in one vmap; "auto": pipeline.GPD_IMAGE_BATCH's for the backend
+    # None: a whole chunk of hands in one vmap; "auto": the backend's (pipeline.GPD_IMAGE_BATCH)
     image_batch: int | None | str = "auto"
 
     def __post_init__(self):
@@ -96,7 +96,8 @@ class CandidateConfig:
         if self.num_finger_placements < 2:
             raise InputError("CandidateConfig.num_finger_placements must be >= 2")
         ib = self.image_batch
-        if not (ib is None or ib == "auto" or (isinstance(ib, int) and ib >= 1)):
+        count = isinstance(ib, int) and not isinstance(ib, bool) and ib >= 1
+        if not (ib is None or ib == "auto" or count):
             raise InputError(
                 f"CandidateConfig.image_batch must be >= 1, None or 'auto', got {ib!r}"
             )

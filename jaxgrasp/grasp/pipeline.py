@@ -108,8 +108,9 @@ _BUCKET_STEP = 1024  # above this, padded counts are multiples of it
 # GPD grasp images per lax.map step by JAX backend (CandidateConfig.image_batch "auto"); a
 # backend not listed images each chunk of `gpd_image.HAND_CHUNK` hands in one vmap. On a CPU
 # wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with 128 or 512); on a
-# GPU each step is a loop of small kernels, so fewer, wider steps launch fewer kernels for
-# the same work. The images are the same bits at any batch.
+# GPU each step is a loop of small kernels, so fewer, wider steps should launch fewer kernels
+# for the same work (reasoned, not yet timed: bench/grasp.py --image-batch 32 compares). The
+# images are the same bits at any batch.
 GPD_IMAGE_BATCH = MappingProxyType({"cpu": 32})
 
 
