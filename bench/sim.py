@@ -212,14 +212,12 @@ def main() -> None:
     p.add_argument("--sweep-trials", type=int, default=10)
     p.add_argument("--sweep-grasps", type=int, default=30, help="grasps per trial")
     a = p.parse_args()
-    a.objects_given = a.objects is not None
-    a.objects = a.objects or ["025_mug", "003_cracker_box"]
     if a.sweep:
         from jaxgrasp.data.ycb import PAPER_OBJECTS
 
-        objects = a.objects if a.objects_given else list(PAPER_OBJECTS)
-        sweep(objects, a.sweep_trials, a.sweep_grasps, a.impl, a.seed)
+        sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed)
         return
+    a.objects = a.objects or ["025_mug", "003_cracker_box"]
     if len(a.impl) != 1:
         p.error("--impl takes several values only with --sweep")
     a.impl = a.impl[0]
