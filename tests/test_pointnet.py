@@ -228,6 +228,32 @@ def test_crop_random_resampling(hand_cloud):
     np.testing.assert_array_equal(empty, np.zeros((6, 3)))
 
 
+def _argsort_slots(mask, n_points, key):
+    """The resampling by its definition: the masked points ordered by a stable argsort (cloud
+    order, or random draws with a key), then strided / first n / drawn with replacement."""
+    count = int(mask.sum())
+    slots = np.arange(n_points)
+    if key is None:
+        return np.argsort(~mask, kind="stable")[(slots * count) // n_points]
+    k_order, k_pick = jax.random.split(key)
+    u = np.asarray(jax.random.uniform(k_order, mask.shape))
+    order = np.argsort(np.where(mask, u, 2.0), kind="stable")
+    repeat = np.asarray(jax.random.randint(k_pick, (n_points,), 0, max(count, 1)))
+    return order[slots if count > n_points else repeat]
+
+
+@pytest.mark.parametrize("n_cloud", [40, 3000])
+def test_resample_slots_equal_a_full_argsort(n_cloud):
+    rng = np.random.default_rng(n_cloud)
+    for count in sorted({0, 1, 7, 24, 25, 26, 39, 40, min(500, n_cloud)}):
+        mask = rng.permutation(n_cloud) < count
+        for key in (None, jax.random.key(count)):
+            got = np.asarray(pn._resample_slots(jnp.asarray(mask), 25, key))
+            np.testing.assert_array_equal(got, _argsort_slots(mask, 25, key))
+            if count:
+                assert mask[got].all()
+
+
 def test_crop_many_equals_per_grasp(hand_cloud):
     world, T, _, _ = hand_cloud
     T2 = _pose(-1.2, [0.31, -0.19, 0.5])

@@ -345,19 +345,25 @@ POINTNETGPD_REGION = ClosingRegion(
 def _resample_slots(mask, n_points: int, key):
     """Indices (n_points,) into the cloud: n of the masked points, without replacement when
     there are more than n, else with replacement (PointNetGPD's np.random.choice). Without a
-    key: evenly strided over the masked points in cloud order (repeats when there are few)."""
+    key: evenly strided over the masked points in cloud order (repeats when there are few).
+
+    Neither way sorts the whole cloud (a per-crop argsort costs 7x more for 2048 crops of a
+    20k-point cloud on a CPU), and both give the indices a stable argsort would: with a key
+    only the n_points lowest draws can be picked, which `lax.top_k` finds (it puts the lower
+    index first among equal keys, as a stable sort does); without one, the j-th masked
+    point is found by a binary search of the running count."""
     count = mask.sum()
     slots = jnp.arange(n_points)
     if key is None:
-        order = jnp.argsort(~mask, stable=True)  # masked points first, in cloud order
         pick = (slots * count) // n_points
-    else:
-        k_order, k_pick = jax.random.split(key)
-        u = jax.random.uniform(k_order, mask.shape)
-        order = jnp.argsort(jnp.where(mask, u, 2.0))  # masked points first, in random order
-        repeat = jax.random.randint(k_pick, (n_points,), 0, jnp.maximum(count, 1))
-        pick = jnp.where(count > n_points, slots, repeat)
-    return order[pick]
+        idx = jnp.searchsorted(jnp.cumsum(mask), pick + 1)  # the pick-th masked point
+        return jnp.where(count > 0, idx, 0)
+    k_order, k_pick = jax.random.split(key)
+    u = jax.random.uniform(k_order, mask.shape)
+    k = min(n_points, mask.shape[0])
+    order = jax.lax.top_k(-jnp.where(mask, u, 2.0), k)[1]  # masked first, in random order
+    repeat = jax.random.randint(k_pick, (n_points,), 0, jnp.maximum(count, 1))
+    return order[jnp.where(count > n_points, slots, repeat)]
 
 
 @functools.partial(jax.jit, static_argnames=("region", "n_points"))
