@@ -99,3 +99,17 @@ def test_frames_at_chosen_steps_and_bad_input(box):
     far[0, 3] = 0.85  # 1.35 m from the arm's base: out of reach
     with pytest.raises(InputError, match="not reachable"):
         _frames_or_skip(scene, obj[0], far, width=64, height=48)
+
+
+def test_closing_frees_the_gl_context_before_exit(box):
+    """No GL context outlives its frames (one kept to exit fails in its own __del__)."""
+    import gc
+
+    scene, _ = box
+    try:
+        render._Offscreen(render.render_model(scene), 8, 8).close()
+    except render.RenderUnavailable as e:
+        pytest.skip(f"no offscreen OpenGL here: {e}")
+    cls = render._context_class(render.gl_backend())
+    gc.collect()
+    assert not [o for o in gc.get_objects() if isinstance(o, cls)]

@@ -207,8 +207,14 @@ class _Offscreen:
         return rgb[::-1].copy()
 
     def close(self) -> None:
-        self.con.free()
-        self.gl.free()
+        """Free the contexts now and drop them. The first import of MuJoCo's GL module (in
+        `_context_class`) leaves the frames that ran it referenced, this object's
+        construction among them; a context kept with it would be deleted only at exit, when
+        its __del__ can no longer reach OpenGL ("Exception ignored in GLContext.__del__")."""
+        con, gl = self.con, self.gl
+        self.con = self.gl = self.scn = self.data = None
+        con.free()
+        gl.free()
 
 
 def _mjv_camera(camera: OrbitCamera, default_lookat):
