@@ -19,6 +19,8 @@ scene: arm capsules, the 2F-85's boxes and pads, the table and every hull of the
 --linesearch early mjx times MJX's solver both with its line search stopped once every
 world has converged (the default, `engines.early_exit_linesearch`: the same states) and
 with MJX's own fixed-length scan of ls_iterations steps, on the same worlds.
+--caps off 8:32 times MJX without and with its contact caps (`PhysicsConfig.
+mjx_max_geom_pairs` : `mjx_max_contact_points`) on the same worlds (impl jax only).
 --sweep times the simulation half of Table I instead (eval/table1.py's execution stage):
 for each object, --sweep-trials settled placements x --sweep-grasps grasps each (6 methods x
 5 ranks = 30 by default; here antipodal candidates on the object's mesh that the planner
@@ -171,6 +173,30 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
         print(f"impl {i2} took {b / a:.2f}x the wall time of impl {i1}")
 
 
+def _caps(text: str) -> tuple[int, int] | None:
+    """--caps value: "off" or PAIRS:POINTS (MJX's max_geom_pairs and max_contact_points)."""
+    if text == "off":
+        return None
+    try:
+        pairs, points = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected off or PAIRS:POINTS, got {text!r}") from None
+    if pairs < 1 or points < 1:
+        raise argparse.ArgumentTypeError(f"caps must be >= 1, got {text!r}")
+    return pairs, points
+
+
+def with_caps(pairs: int, points: int):
+    """The default SimConfig with MJX's contact caps set."""
+    import dataclasses
+
+    from jaxgrasp.sim.scene import DEFAULT_CONFIG
+
+    physics = dataclasses.replace(DEFAULT_CONFIG.physics, mjx_max_geom_pairs=pairs,
+                                  mjx_max_contact_points=points)  # fmt: skip
+    return dataclasses.replace(DEFAULT_CONFIG, physics=physics)
+
+
 def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
                  linesearch: str = "early"):  # fmt: skip
     from jaxgrasp.sim import engines
@@ -203,6 +229,9 @@ def main() -> None:
     p.add_argument("--linesearch", nargs="+", default=["early"], choices=["early", "mjx"],
                    help="impl jax: MJX's line search stopped when converged (early) and/or "
                         "its fixed-length scan (mjx), timed side by side")  # fmt: skip
+    p.add_argument("--caps", nargs="+", default=["off"], type=_caps,
+                   help="impl jax: MJX contact caps PAIRS:POINTS, or off; several are timed "
+                        "side by side on the same worlds")  # fmt: skip
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
@@ -221,6 +250,8 @@ def main() -> None:
     if len(a.impl) != 1:
         p.error("--impl takes several values only with --sweep")
     a.impl = a.impl[0]
+    if a.impl != "jax" and a.caps != [None]:
+        p.error("--caps applies to impl jax only")
     if not 1 <= a.steps <= STEPS_PER_GRASP:
         p.error(f"--steps must be in 1..{STEPS_PER_GRASP}")
 
@@ -237,12 +268,17 @@ def main() -> None:
         qpos0, ctrl, _, reach = make_worlds(scene, max(a.worlds + [a.c_worlds]), a.placements,
                                             a.seed)  # fmt: skip
         for n in a.worlds:
-            for ls in a.linesearch if a.impl == "jax" else ["early"]:
-                comp, run, bad = time_rollout(scene, qpos0[:n], ctrl[:n], a.steps, a.impl,
-                                              a.repeats, ls)  # fmt: skip
-                impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
-                rows.append((name, hulls, impl, n, comp, run, bad, reach))
-                print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s", flush=True)
+            for caps in a.caps:
+                capped = scene if caps is None else scene_for(name, with_caps(*caps))
+                for ls in a.linesearch if a.impl == "jax" else ["early"]:
+                    comp, run, bad = time_rollout(capped, qpos0[:n], ctrl[:n], a.steps, a.impl,
+                                                  a.repeats, ls)  # fmt: skip
+                    impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
+                    if caps is not None:
+                        impl += f", caps {caps[0]}:{caps[1]}"
+                    rows.append((name, hulls, impl, n, comp, run, bad, reach))
+                    print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s",
+                          flush=True)  # fmt: skip
         if a.c_worlds:
             comp, run, bad = time_rollout(scene, qpos0[: a.c_worlds], ctrl[: a.c_worlds],
                                           a.steps, "c", a.repeats)  # fmt: skip
@@ -268,6 +304,12 @@ def main() -> None:
         if (name, n) in by_ls["early"]:
             print(f"\n{name}, {n} worlds: MJX's own line search / early exit = "
                   f"{t_own / by_ls['early'][name, n]:.2f}x run time")  # fmt: skip
+    plain = {(r[0], r[2], r[3]): r[5] for r in rows if ", caps" not in r[2]}
+    for name, _, impl, n, _, run, _, _ in rows:
+        base, sep, caps = impl.partition(", caps ")
+        if sep and (name, base, n) in plain:
+            print(f"\n{name}, {n} worlds, {base}: no caps / caps {caps} = "
+                  f"{plain[name, base, n] / run:.2f}x run time")  # fmt: skip
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
 
