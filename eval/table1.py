@@ -73,6 +73,7 @@ SOURCES = ("partial", "completion", "mc")
 NUM_CANDIDATES = 15
 RANK = 5
 NUM_MC = 60
+DEVICE_FIELD = "device"  # per trial: the JAX device that ran its perception
 
 
 # ----------------------------------------------------------------------------- perception
@@ -148,6 +149,8 @@ def perceive_object(
     loses at most one trial's perception. Each trial draws only from its own generator
     (`trials.trial_rng(seed, i)`), so the resumed result is the uninterrupted one.
     """
+    import jax
+
     from jaxgrasp.sim.perception import partial_view
     from jaxgrasp.sim.scene import scene_for
     from jaxgrasp.sim.trials import object_pose, random_placement, settle, trial_rng
@@ -167,9 +170,13 @@ def perceive_object(
         n_points.append(len(cloud))
         per_trial.append(perceive_trial(cloud, T_cam, model, scorers,
                                         int(rngs[i].integers(2**31)), weights))  # fmt: skip
+        # Perception's floating point differs slightly between devices: say where it ran.
+        per_trial[-1][DEVICE_FIELD] = np.array(jax.devices()[0].device_kind)
         if part is not None and i + 1 < trials:
             _save_part(part, tag, obj7, settle_bad, per_trial, n_points)
-    data = {"obj7": obj7, "settle_invalid": settle_bad, "n_points": np.array(n_points)}
+    data = {"obj7": obj7, "settle_invalid": settle_bad, "n_points": np.array(n_points),
+            "devices": np.array(sorted({str(t.get(DEVICE_FIELD, "unrecorded"))
+                                        for t in per_trial}))}  # fmt: skip
     for scorer in scorers:
         for source in SOURCES:
             for field, shape, fill in (
@@ -354,6 +361,7 @@ def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dic
         per_method[m["name"]] = {"success": succ.astype(int).tolist(), "causes": dict(causes)}
     done = {
         "tag": tag, "impl": args.impl, "object": name, "trials": B, "seed": args.seed,
+        "perception_devices": data.get("devices", np.array([])).tolist(),
         "trial_seeds": [[args.seed, b] for b in range(B)], "n_points": data["n_points"].tolist(),
         "settle_invalid": int(np.sum(data["settle_invalid"])), "simulated_grasps": len(keys),
         "feasible_share": {k: float(v[data[k + "/valid"]].mean()) if data[k + "/valid"].any()

@@ -3,6 +3,7 @@
 import importlib.util
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -116,6 +117,8 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     assert resumed.keys() == whole.keys()
     for k in whole:
         np.testing.assert_array_equal(resumed[k], whole[k], err_msg=k)
+    # Each trial records the device of its perception, kept through the resume.
+    assert resumed["devices"].tolist() == [jax.devices()[0].device_kind]
     # Another run's tag (other trials, seed or scorers) does not reuse the file.
     calls.clear()
     table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="other")
