@@ -188,13 +188,10 @@ def _caps(text: str) -> tuple[int, int] | None:
 
 def with_caps(pairs: int, points: int):
     """The default SimConfig with MJX's contact caps set."""
-    import dataclasses
+    from jaxgrasp.sim.config import PhysicsConfig, SimConfig
 
-    from jaxgrasp.sim.scene import DEFAULT_CONFIG
-
-    physics = dataclasses.replace(DEFAULT_CONFIG.physics, mjx_max_geom_pairs=pairs,
-                                  mjx_max_contact_points=points)  # fmt: skip
-    return dataclasses.replace(DEFAULT_CONFIG, physics=physics)
+    physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points)
+    return SimConfig(physics=physics)
 
 
 def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
@@ -229,7 +226,7 @@ def main() -> None:
     p.add_argument("--linesearch", nargs="+", default=["early"], choices=["early", "mjx"],
                    help="impl jax: MJX's line search stopped when converged (early) and/or "
                         "its fixed-length scan (mjx), timed side by side")  # fmt: skip
-    p.add_argument("--caps", nargs="+", default=["off"], type=_caps,
+    p.add_argument("--caps", nargs="+", default=[None], type=_caps,
                    help="impl jax: MJX contact caps PAIRS:POINTS, or off; several are timed "
                         "side by side on the same worlds")  # fmt: skip
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
@@ -262,6 +259,7 @@ def main() -> None:
 
     dev = jax.devices()[0]
     rows = []
+    jax_runs = {}  # (object, worlds, line search, caps) -> run time of impl jax
     for name in a.objects:
         scene = scene_for(name)
         hulls = len(scene.obj.hulls)
@@ -277,6 +275,8 @@ def main() -> None:
                     if caps is not None:
                         impl += f", caps {caps[0]}:{caps[1]}"
                     rows.append((name, hulls, impl, n, comp, run, bad, reach))
+                    if a.impl == "jax":
+                        jax_runs[name, n, ls, caps] = run
                     print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s",
                           flush=True)  # fmt: skip
         if a.c_worlds:
@@ -292,24 +292,19 @@ def main() -> None:
           "| trials/min | invalid | ratio to c |")  # fmt: skip
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     c_rate = {r[0]: r[3] * a.steps / r[5] for r in rows if r[2] == "c"}
-    by_ls = {ls: {(r[0], r[3]): r[5] for r in rows if r[2] == f"jax ({ls} ls)"}
-             for ls in ("early", "mjx")}  # fmt: skip
     for name, hulls, impl, n, comp, run, bad, _ in rows:
         rate = n * a.steps / run
         tpm = 60 * n / GRASPS_PER_TRIAL / (run * STEPS_PER_GRASP / a.steps)
         ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
         print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
               f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
-    for (name, n), t_own in by_ls["mjx"].items():
-        if (name, n) in by_ls["early"]:
+    for (name, n, ls, caps), run in jax_runs.items():
+        if ls == "mjx" and caps is None and (name, n, "early", None) in jax_runs:
             print(f"\n{name}, {n} worlds: MJX's own line search / early exit = "
-                  f"{t_own / by_ls['early'][name, n]:.2f}x run time")  # fmt: skip
-    plain = {(r[0], r[2], r[3]): r[5] for r in rows if ", caps" not in r[2]}
-    for name, _, impl, n, _, run, _, _ in rows:
-        base, sep, caps = impl.partition(", caps ")
-        if sep and (name, base, n) in plain:
-            print(f"\n{name}, {n} worlds, {base}: no caps / caps {caps} = "
-                  f"{plain[name, base, n] / run:.2f}x run time")  # fmt: skip
+                  f"{run / jax_runs[name, n, 'early', None]:.2f}x run time")  # fmt: skip
+        if caps is not None and (name, n, ls, None) in jax_runs:
+            print(f"\n{name}, {n} worlds, {ls} ls: no caps / caps {caps[0]}:{caps[1]} = "
+                  f"{jax_runs[name, n, ls, None] / run:.2f}x run time")  # fmt: skip
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
 
