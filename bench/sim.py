@@ -20,7 +20,8 @@ scene: arm capsules, the 2F-85's boxes and pads, the table and every hull of the
 world has converged (the default, `engines.early_exit_linesearch`: the same states) and
 with MJX's own fixed-length scan of ls_iterations steps, on the same worlds.
 --caps off 8:32 times MJX without and with its contact caps (`PhysicsConfig.
-mjx_max_geom_pairs` : `mjx_max_contact_points`) on the same worlds (impl jax only).
+mjx_max_geom_pairs` : `mjx_max_contact_points`, 8:32 by default) on the same worlds (impl
+jax only; without --caps, the default caps).
 --sweep times the simulation half of Table I instead (eval/table1.py's execution stage):
 for each object, --sweep-trials settled placements x --sweep-grasps grasps each (6 methods x
 5 ranks = 30 by default; here antipodal candidates on the object's mesh that the planner
@@ -173,10 +174,11 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
         print(f"impl {i2} took {b / a:.2f}x the wall time of impl {i1}")
 
 
-def _caps(text: str) -> tuple[int, int] | None:
-    """--caps value: "off" or PAIRS:POINTS (MJX's max_geom_pairs and max_contact_points)."""
+def _caps(text: str) -> tuple[int, int]:
+    """--caps value: "off" (-1:-1) or PAIRS:POINTS (MJX's max_geom_pairs and
+    max_contact_points)."""
     if text == "off":
-        return None
+        return -1, -1
     try:
         pairs, points = (int(v) for v in text.split(":"))
     except ValueError:
@@ -187,7 +189,7 @@ def _caps(text: str) -> tuple[int, int] | None:
 
 
 def with_caps(pairs: int, points: int):
-    """The default SimConfig with MJX's contact caps set."""
+    """The default SimConfig with MJX's contact caps set (-1: no cap)."""
     from jaxgrasp.sim.config import PhysicsConfig, SimConfig
 
     physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points)
@@ -228,7 +230,8 @@ def main() -> None:
                         "its fixed-length scan (mjx), timed side by side")  # fmt: skip
     p.add_argument("--caps", nargs="+", default=[None], type=_caps,
                    help="impl jax: MJX contact caps PAIRS:POINTS, or off; several are timed "
-                        "side by side on the same worlds")  # fmt: skip
+                        "side by side on the same worlds (default: PhysicsConfig's, "
+                        "8:32)")  # fmt: skip
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
@@ -241,6 +244,9 @@ def main() -> None:
     if a.sweep:
         from jaxgrasp.data.ycb import PAPER_OBJECTS
 
+        if a.caps != [None]:
+            p.error("--caps: the sweep runs MJX with the default caps (PhysicsConfig)")
+
         sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed)
         return
     a.objects = a.objects or ["025_mug", "003_cracker_box"]
@@ -249,6 +255,10 @@ def main() -> None:
     a.impl = a.impl[0]
     if a.impl != "jax" and a.caps != [None]:
         p.error("--caps applies to impl jax only")
+    from jaxgrasp.sim.config import PhysicsConfig
+
+    default_caps = (PhysicsConfig().mjx_max_geom_pairs, PhysicsConfig().mjx_max_contact_points)
+    a.caps = [default_caps if c is None else c for c in a.caps]
     if not 1 <= a.steps <= STEPS_PER_GRASP:
         p.error(f"--steps must be in 1..{STEPS_PER_GRASP}")
 
@@ -267,13 +277,13 @@ def main() -> None:
                                             a.seed)  # fmt: skip
         for n in a.worlds:
             for caps in a.caps:
-                capped = scene if caps is None else scene_for(name, with_caps(*caps))
+                capped = scene if caps == default_caps else scene_for(name, with_caps(*caps))
                 for ls in a.linesearch if a.impl == "jax" else ["early"]:
                     comp, run, bad = time_rollout(capped, qpos0[:n], ctrl[:n], a.steps, a.impl,
                                                   a.repeats, ls)  # fmt: skip
                     impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
-                    if caps is not None:
-                        impl += f", caps {caps[0]}:{caps[1]}"
+                    if a.impl == "jax":
+                        impl += ", no caps" if caps == (-1, -1) else f", caps {caps[0]}:{caps[1]}"
                     rows.append((name, hulls, impl, n, comp, run, bad, reach))
                     if a.impl == "jax":
                         jax_runs[name, n, ls, caps] = run
@@ -299,12 +309,13 @@ def main() -> None:
         print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
               f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
     for (name, n, ls, caps), run in jax_runs.items():
-        if ls == "mjx" and caps is None and (name, n, "early", None) in jax_runs:
-            print(f"\n{name}, {n} worlds: MJX's own line search / early exit = "
-                  f"{run / jax_runs[name, n, 'early', None]:.2f}x run time")  # fmt: skip
-        if caps is not None and (name, n, ls, None) in jax_runs:
+        if ls == "mjx" and (name, n, "early", caps) in jax_runs:
+            early = jax_runs[name, n, "early", caps]
+            print(f"\n{name}, {n} worlds, caps {caps[0]}:{caps[1]}: MJX's own line search / "
+                  f"early exit = {run / early:.2f}x run time")  # fmt: skip
+        if caps != (-1, -1) and (name, n, ls, (-1, -1)) in jax_runs:
             print(f"\n{name}, {n} worlds, {ls} ls: no caps / caps {caps[0]}:{caps[1]} = "
-                  f"{jax_runs[name, n, ls, None] / run:.2f}x run time")  # fmt: skip
+                  f"{jax_runs[name, n, ls, (-1, -1)] / run:.2f}x run time")  # fmt: skip
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
 

@@ -250,22 +250,23 @@ def test_thin_hull_keeps_the_volume_of_a_many_vertex_box():
 
 def test_mjx_contact_caps_shrink_mjx_arrays_and_leave_c_alone(menagerie_root):
     """The MJX caps are the model's numerics: MJX's contact slots and constraint rows
-    shrink; MuJoCo's C engine steps the model exactly as without them."""
+    shrink (the default caps, and lower ones further); MuJoCo's C engine steps the model
+    exactly as without them."""
     from mujoco import mjx
 
     from jaxgrasp.sim.config import PhysicsConfig, SimConfig
 
-    free, capped = (
-        scene_for("box"),
-        scene_for(
-            "box", SimConfig(physics=PhysicsConfig(mjx_max_geom_pairs=4, mjx_max_contact_points=8))
-        ),
-    )
+    def caps(pairs, points):
+        physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points)
+        return scene_for("box", SimConfig(physics=physics))
+
+    free, default, capped = caps(-1, -1), scene_for("box"), caps(4, 8)
     sizes = []
-    for s in (free, capped):
+    for s in (free, default, capped):
         d = mjx.make_data(mjx.put_model(s.model))
         sizes.append((d._impl.contact.geom.shape[0], d._impl.efc_J.shape[0]))
-    assert sizes[1][0] < sizes[0][0] and sizes[1][1] < sizes[0][1]
+    assert sizes[2][0] < sizes[1][0] < sizes[0][0], sizes
+    assert sizes[2][1] < sizes[1][1] < sizes[0][1], sizes
     T = np.eye(4)
     T[2, 3] = trials.SETTLE_DROP
     a, _ = trials.settle(free, T[None], impl="c")

@@ -57,8 +57,12 @@ class PhysicsConfig:
       max_geom_pairs runs each collision function only on that many of its pairs, the
       nearest by bounding sphere (planes are exempt); max_contact_points keeps that many of
       each condim's contacts, the deepest. Both shrink MJX's fixed contact and constraint
-      arrays (104 slots and 352 constraint rows per world for a two-hull object), whose
-      every row the solver evaluates at every line-search step. -1: no cap.
+      arrays (104 slots and 352 constraint rows per world for a two-hull object, 56 and 208
+      with the caps), whose every row the solver evaluates at every line-search step. -1: no
+      cap. Default 8 and 32: on an H100 (4096 worlds of the cracker box, 300 steps of its
+      grasp, early line search) they stepped 3.9x faster than no caps (291 k against 75 k
+      env-steps/s), and with them MJX gave the C engine's outcome on 48 of 48 whole grasp
+      executions (box, cracker box, mug: README, "Simulation").
     gravcomp: gravity compensation of the robot's own bodies, as Kinova's low-level
       controller does; without it the kp = 2000 servos sag ~0.01 rad under the arm's weight
       (~8 mm at the tool). The held object's weight is not compensated.
@@ -76,8 +80,8 @@ class PhysicsConfig:
     object_condim: int = 3
     density: float = 800.0
     min_mass: float = 0.01
-    mjx_max_geom_pairs: int = -1
-    mjx_max_contact_points: int = -1
+    mjx_max_geom_pairs: int = 8
+    mjx_max_contact_points: int = 32
     gravcomp: bool = True
 
     def __post_init__(self):
