@@ -29,7 +29,9 @@ accepts, as Table I executes only those: `sweep_grasps`), executed by
 `trials.execute_grasps` (IK, 2600 steps, outcome classification) with every --impl given,
 one after the other on the same grasps. The sweep's time is each impl's execution, compile
 included, which is what a fresh sweep costs; the setup (scene, settling, candidates and
-their feasibility: the perception stage's share of Table I) is printed apart. Target
+their feasibility: the perception stage's share of Table I) is printed apart, and
+--sweep-setup FILE keeps it for the next run. With several --impl, each grasp's outcome is
+compared with the first impl's. Target
 (issue brief): the whole sweep (10 objects x 10 trials x 30 grasps) under 3 minutes on one
 H100, compile included.
 
@@ -116,28 +118,62 @@ def sweep_grasps(scene, obj7, per: int, seed: int) -> tuple[np.ndarray, float]:
     return out, float(np.mean(shares))
 
 
-def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
+def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str | None):
+    """(obj7 (B, 7), settle-invalid (B,), grasps (B, per, 4, 4), feasible share, seconds) of
+    one object's sweep: random placements settled by the C engine, then `sweep_grasps`.
+
+    With `cache` (an .npz), an object already in it for the same trials, grasps and seed is
+    read from it instead (seconds 0), and a new one is added; the file is written to a
+    temporary name and renamed, so an interrupted run leaves the last whole file."""
+    from jaxgrasp.sim.trials import random_placement, settle
+
+    key = f"{name}/{trials}x{per}/seed{seed}"
+    stored = {}
+    if cache and os.path.exists(cache):
+        with np.load(cache) as z:
+            stored = {k: z[k] for k in z.files}
+    if f"{key}/grasps" in stored:
+        feasible = float(stored[f"{key}/feasible"])
+        return stored[f"{key}/obj7"], stored[f"{key}/bad"], stored[f"{key}/grasps"], feasible, 0.0
+    t = time.perf_counter()
+    rng = np.random.default_rng(seed)  # placements only; candidates draw from `seed`
+    placed = np.stack([random_placement(scene, rng) for _ in range(trials)])
+    obj7, bad = settle(scene, placed, "c")
+    grasps, feasible = sweep_grasps(scene, obj7, per, seed)
+    seconds = time.perf_counter() - t
+    if cache:
+        stored.update({f"{key}/obj7": obj7, f"{key}/bad": bad, f"{key}/grasps": grasps,
+                       f"{key}/feasible": np.float64(feasible)})  # fmt: skip
+        tmp = f"{cache}.tmp.npz"
+        np.savez_compressed(tmp, **stored)
+        os.replace(tmp, cache)
+    return obj7, bad, grasps, feasible, seconds
+
+
+def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = None) -> None:
     """Wall time of the Table I execution stage per object and impl, compile included.
 
     impl "c" skips the grasps that the plan refuses (unreachable, or touching at the
-    pre-grasp) and "jax" pads them with a still arm (fixed shapes), as in eval/table1.py."""
+    pre-grasp) and "jax" pads them with a still arm (fixed shapes), as in eval/table1.py.
+    With several impls, each grasp's outcome is compared with the first impl's."""
     import jax
     import mujoco
 
     from jaxgrasp.sim.scene import scene_for
-    from jaxgrasp.sim.trials import execute_grasps, random_placement, settle
+    from jaxgrasp.sim.trials import execute_grasps
 
     rows, t_setup = [], 0.0
     t_all = {impl: 0.0 for impl in impls}
+    agree = {impl: [0, 0] for impl in impls[1:]}  # same outcome as impls[0], grasps
     for name in objects:
         t = time.perf_counter()
         scene = scene_for(name)
-        rng = np.random.default_rng(seed)  # placements only; candidates draw from `seed`
-        placed = np.stack([random_placement(scene, rng) for _ in range(trials)])
-        obj7, bad = settle(scene, placed, "c")
-        grasps, feasible = sweep_grasps(scene, obj7, per, seed)
+        obj7, bad, grasps, feasible, seconds = sweep_setup(scene, name, trials, per, seed, cache)
         setup = time.perf_counter() - t
         t_setup += setup
+        cached = "" if seconds else " (the scene; placements and grasps read from the file)"
+        print(f"  {name}: setup {setup:.1f} s{cached}", flush=True)
+        first = None
         for impl in impls:
             t = time.perf_counter()
             ex = execute_grasps(scene, obj7, grasps, None, impl, settle_invalid=bad)
@@ -148,9 +184,17 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
             rows.append((name, len(scene.obj.hulls), impl, trials * per, feasible, setup, wall,
                          roll, float(o.success.mean())))  # fmt: skip
             causes = dict(Counter(o.cause[~o.success].astype(str).tolist()))
+            same = ""
+            if first is None:
+                first = o.cause.astype(str)
+            else:
+                hits = int((o.cause.astype(str) == first).sum())
+                agree[impl][0] += hits
+                agree[impl][1] += first.size
+                same = f", same outcome as {impls[0]}: {hits}/{first.size}"
             print(
-                f"  {name} {impl}: setup {setup:.1f} s, execution {wall:.1f} s, "
-                f"success {o.success.mean():.0%}, failures {causes}",
+                f"  {name} {impl}: execution {wall:.1f} s, success {o.success.mean():.0%}, "
+                f"failures {causes}{same}",
                 flush=True,
             )
     dev = jax.devices()[0].device_kind
@@ -172,6 +216,9 @@ def sweep(objects, trials: int, per: int, impls, seed: int) -> None:
     if len(t_all) == 2:
         (i1, a), (i2, b) = t_all.items()
         print(f"impl {i2} took {b / a:.2f}x the wall time of impl {i1}")
+    for impl, (hits, n) in agree.items():
+        print(f"impl {impl} gave impl {impls[0]}'s outcome (success or failure cause) on "
+              f"{hits} of {n} grasps ({hits / max(n, 1):.1%})")  # fmt: skip
 
 
 def _caps(text: str) -> tuple[int, int]:
@@ -240,14 +287,21 @@ def main() -> None:
                         "values here, and --objects defaults to the paper's 10")  # fmt: skip
     p.add_argument("--sweep-trials", type=int, default=10)
     p.add_argument("--sweep-grasps", type=int, default=30, help="grasps per trial")
+    p.add_argument("--sweep-setup", default=None, metavar="NPZ",
+                   help="--sweep: keep each object's settled placements and grasps in this "
+                        "file and reuse them (the setup is computed once, e.g. on a CPU, and "
+                        "the execution timed elsewhere on the same grasps)")  # fmt: skip
     a = p.parse_args()
     if a.sweep:
         from jaxgrasp.data.ycb import PAPER_OBJECTS
 
         if a.caps != [None]:
             p.error("--caps: the sweep runs MJX with the default caps (PhysicsConfig)")
+        if len(set(a.impl)) != len(a.impl):
+            p.error("--impl: each impl once")
 
-        sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed)
+        sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed,
+              a.sweep_setup)  # fmt: skip
         return
     a.objects = a.objects or ["025_mug", "003_cracker_box"]
     if len(a.impl) != 1:

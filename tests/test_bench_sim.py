@@ -1,0 +1,36 @@
+"""bench/sim.py's sweep setup: computed once, kept in a file, read back unchanged."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from jaxgrasp.sim.scene import scene_for
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "sim.py"
+
+
+def load_bench():
+    spec = importlib.util.spec_from_file_location("bench_sim", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sweep_setup_is_kept_and_reused(menagerie_root, tmp_path):
+    bench = load_bench()
+    scene = scene_for("box")
+    cache = str(tmp_path / "setup.npz")
+    obj7, bad, grasps, feasible, seconds = bench.sweep_setup(scene, "box", 2, 3, 0, cache)
+    assert seconds > 0 and obj7.shape == (2, 7) and bad.shape == (2,)
+    assert grasps.shape == (2, 3, 4, 4) and 0 < feasible <= 1
+    again = bench.sweep_setup(scene, "box", 2, 3, 0, cache)
+    assert again[4] == 0.0  # read from the file
+    for a, b in zip((obj7, bad, grasps, feasible), again[:4], strict=True):
+        np.testing.assert_array_equal(a, b)
+    # another seed is a new entry beside the first, which stays
+    other = bench.sweep_setup(scene, "box", 2, 3, 1, cache)
+    assert other[4] > 0
+    with np.load(cache) as z:
+        assert {"box/2x3/seed0/grasps", "box/2x3/seed1/grasps"} <= set(z.files)
+    assert not list(tmp_path.glob("*.tmp*"))
