@@ -118,13 +118,21 @@ def sweep_grasps(scene, obj7, per: int, seed: int) -> tuple[np.ndarray, float]:
     return out, float(np.mean(shares))
 
 
+def scene_signature(scene) -> np.ndarray:
+    """What a stored sweep setup depends on beyond the object's name: the model's sizes, the
+    object's hull count and total mass (float64)."""
+    m = scene.model
+    return np.array([m.nq, m.nbody, m.ngeom, len(scene.obj.hulls), float(m.body_mass.sum())])
+
+
 def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str | None):
     """(obj7 (B, 7), settle-invalid (B,), grasps (B, per, 4, 4), feasible share, seconds) of
     one object's sweep: random placements settled by the C engine, then `sweep_grasps`.
 
-    With `cache` (an .npz), an object already in it for the same trials, grasps and seed is
-    read from it instead (seconds 0), and a new one is added; the file is written to a
-    temporary name and renamed, so an interrupted run leaves the last whole file."""
+    With `cache` (an .npz), an object already in it for the same trials, grasps, seed and
+    scene (`scene_signature`) is read from it instead (seconds 0); a new or changed one is
+    computed and stored. The file is written to a temporary name and renamed, so an
+    interrupted run leaves the last whole file."""
     from jaxgrasp.sim.trials import random_placement, settle
 
     key = f"{name}/{trials}x{per}/seed{seed}"
@@ -132,7 +140,8 @@ def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str |
     if cache and os.path.exists(cache):
         with np.load(cache) as z:
             stored = {k: z[k] for k in z.files}
-    if f"{key}/grasps" in stored:
+    same_scene = np.array_equal(stored.get(f"{key}/scene", []), scene_signature(scene))
+    if f"{key}/grasps" in stored and same_scene:
         feasible = float(stored[f"{key}/feasible"])
         return stored[f"{key}/obj7"], stored[f"{key}/bad"], stored[f"{key}/grasps"], feasible, 0.0
     t = time.perf_counter()
@@ -143,7 +152,8 @@ def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str |
     seconds = time.perf_counter() - t
     if cache:
         stored.update({f"{key}/obj7": obj7, f"{key}/bad": bad, f"{key}/grasps": grasps,
-                       f"{key}/feasible": np.float64(feasible)})  # fmt: skip
+                       f"{key}/feasible": np.float64(feasible),
+                       f"{key}/scene": scene_signature(scene)})  # fmt: skip
         tmp = f"{cache}.tmp.npz"
         np.savez_compressed(tmp, **stored)
         os.replace(tmp, cache)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxgrasp.sim.config import PhysicsConfig, SimConfig
 from jaxgrasp.sim.scene import scene_for
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "sim.py"
@@ -34,3 +35,6 @@ def test_sweep_setup_is_kept_and_reused(menagerie_root, tmp_path):
     with np.load(cache) as z:
         assert {"box/2x3/seed0/grasps", "box/2x3/seed1/grasps"} <= set(z.files)
     assert not list(tmp_path.glob("*.tmp*"))
+    # a changed scene (here a heavier box) is not served the stored setup
+    heavier = scene_for("box", SimConfig(physics=PhysicsConfig(density=2000.0)))
+    assert bench.sweep_setup(heavier, "box", 2, 3, 0, cache)[4] > 0
