@@ -291,14 +291,18 @@ def check_grasps(scores, contact_points, grasp_mask=None):
     grasp_mask = _mask(grasp_mask, g, "grasp_mask")
     if not _concrete(scores, cps, grasp_mask):
         return scores, cps, grasp_mask
-    st = jax.device_get(_grasp_stats(scores, cps, grasp_mask))
+    _raise_grasp_problems(jax.device_get(_grasp_stats(scores, cps, grasp_mask)))
+    return scores, cps, grasp_mask
+
+
+def _raise_grasp_problems(st) -> None:
+    """InputError for the first problem that `_grasp_stats` found, if any."""
     if st["bad_scores"]:
         raise InputError(f"scores: {st['bad_scores']} valid grasp(s) have NaN or Inf scores")
     if st["bad_cps"] >= 0:
         raise InputError(f"contact_points: NaN or Inf in grasp {st['bad_cps']}")
     if st["off_box"] >= 0:
         raise InputError(f"contact_points: the 8 points of grasp {st['off_box']} do not form a box")
-    return scores, cps, grasp_mask
 
 
 def check_points_std(points, std, point_mask=None):
@@ -315,7 +319,12 @@ def check_points_std(points, std, point_mask=None):
     point_mask = _mask(point_mask, n, "point_mask")
     if not _concrete(points, std, point_mask):
         return points, std, point_mask
-    st = jax.device_get(_cloud_stats(points, std, point_mask))
+    _raise_cloud_problems(jax.device_get(_cloud_stats(points, std, point_mask)))
+    return points, std, point_mask
+
+
+def _raise_cloud_problems(st) -> None:
+    """InputError for the first problem that `_cloud_stats` found, if any."""
     if st["n_valid"] == 0:
         raise InputError("points: no valid point")
     if st["bad_points"]:
@@ -331,7 +340,6 @@ def check_points_std(points, std, point_mask=None):
         raise InputError(f"std: negative value {st['min_std']:.3g}; std must be >= 0")
     if st["inf_std"]:
         raise InputError("std: infinite value(s)")
-    return points, std, point_mask
 
 
 # ---------------------------------------------------------------- public Algorithm 1
@@ -359,8 +367,53 @@ def rescore(
     if reduction not in REDUCTIONS:
         raise InputError(f"reduction: expected one of {REDUCTIONS}, got {reduction!r}")
     w = check_nonnegative(w_u, "w_u")
-    scores, cps, grasp_mask = check_grasps(scores, contact_points, grasp_mask)
-    points, std, point_mask = check_points_std(points, std, point_mask)
-    return rescore_arrays(
+    scores, cps = _float(scores, "scores"), _float(contact_points, "contact_points")
+    points, std = _float(points, "points"), _float(std, "std")
+    point_mask = None if point_mask is None else jnp.asarray(point_mask)
+    grasp_mask = None if grasp_mask is None else jnp.asarray(grasp_mask)
+    _check_shapes(scores, cps, points, std, point_mask, grasp_mask)
+    if not _concrete(scores, cps, points, std, point_mask, grasp_mask):
+        g, n = scores.shape[0], points.shape[0]
+        return rescore_arrays(scores, cps, points, std, jnp.float32(w), _mask(point_mask, n, ""),
+                              _mask(grasp_mask, g, ""), reduction=reduction)  # fmt: skip
+    # One call computes the checks' statistics and the result, and one transfer brings the
+    # statistics to the host: on a GPU each separate call and transfer costs more than the
+    # reduction itself.
+    grasp_st, cloud_st, result = _checked_rescore(
         scores, cps, points, std, jnp.float32(w), point_mask, grasp_mask, reduction=reduction
     )
+    grasp_st, cloud_st = jax.device_get((grasp_st, cloud_st))
+    _raise_grasp_problems(grasp_st)
+    _raise_cloud_problems(cloud_st)
+    return result
+
+
+def _check_shapes(scores, cps, points, std, point_mask, grasp_mask) -> None:
+    _shape(scores, (None,), "scores", "(G,)")
+    g = scores.shape[0]
+    if g == 0:
+        raise InputError("scores: no grasp given")
+    _shape(cps, (g, NUM_CONTACTS, 3), "contact_points", f"({g}, 8, 3) for {g} scores")
+    if grasp_mask is not None:
+        _shape(grasp_mask, (g,), "grasp_mask", f"({g},)")
+    _shape(points, (None, 3), "points", "(N, 3)")
+    n = points.shape[0]
+    if n == 0:
+        raise InputError("points: the cloud is empty")
+    _shape(std, (n,), "std", f"({n},) for {n} points")
+    if point_mask is not None:
+        _shape(point_mask, (n,), "point_mask", f"({n},)")
+
+
+@partial(jax.jit, static_argnames=("reduction",))
+def _checked_rescore(scores, cps, points, std, w_u, point_mask, grasp_mask, reduction: str):
+    """(grasp statistics, cloud statistics, RescoreResult) in one call; None masks: all valid."""
+    if grasp_mask is None:
+        grasp_mask = jnp.ones(scores.shape, bool)
+    if point_mask is None:
+        point_mask = jnp.ones(points.shape[:1], bool)
+    grasp_mask, point_mask = jnp.asarray(grasp_mask, bool), jnp.asarray(point_mask, bool)
+    result = rescore_arrays(
+        scores, cps, points, std, w_u, point_mask, grasp_mask, reduction=reduction
+    )
+    return _grasp_stats(scores, cps, grasp_mask), _cloud_stats(points, std, point_mask), result
