@@ -226,11 +226,22 @@ def _float(x, name: str) -> Array:
         raise InputError(f"{name}: not a numeric array ({e})") from None
 
 
-def _mask(mask, n: int, name: str) -> Array:
+def _mask_or_none(mask, n: int, name: str) -> Array | None:
+    """The mask as a bool array of shape (n,), or None (all valid) when not given."""
     if mask is None:
-        return jnp.ones((n,), dtype=bool)
+        return None
     _shape(mask, (n,), name, f"({n},)")
     return jnp.asarray(mask).astype(bool)
+
+
+def _or_all_valid(mask, n: int) -> Array:
+    """`mask`, or all True (n,) for None; inside or outside jit."""
+    return jnp.ones((n,), dtype=bool) if mask is None else mask
+
+
+def _mask(mask, n: int, name: str) -> Array:
+    """The mask as a bool array of shape (n,); all True when not given."""
+    return _or_all_valid(_mask_or_none(mask, n, name), n)
 
 
 def check_nonnegative(x, name: str) -> float:
@@ -282,17 +293,24 @@ def check_grasps(scores, contact_points, grasp_mask=None):
     Valid grasps need finite scores and 8 contact points that form a box; invalid ones
     (padding) may hold anything. Value checks run only on concrete (non-traced) arrays.
     """
+    scores, cps, grasp_mask = _grasp_arrays(scores, contact_points, grasp_mask)
+    grasp_mask = _or_all_valid(grasp_mask, scores.shape[0])
+    if not _concrete(scores, cps, grasp_mask):
+        return scores, cps, grasp_mask
+    _raise_grasp_problems(jax.device_get(_grasp_stats(scores, cps, grasp_mask)))
+    return scores, cps, grasp_mask
+
+
+def _grasp_arrays(scores, contact_points, grasp_mask):
+    """float32 scores (G,), contact points (G, 8, 3) and bool mask (G,) or None; shapes
+    checked."""
     scores, cps = _float(scores, "scores"), _float(contact_points, "contact_points")
     _shape(scores, (None,), "scores", "(G,)")
     g = scores.shape[0]
     if g == 0:
         raise InputError("scores: no grasp given")
     _shape(cps, (g, NUM_CONTACTS, 3), "contact_points", f"({g}, 8, 3) for {g} scores")
-    grasp_mask = _mask(grasp_mask, g, "grasp_mask")
-    if not _concrete(scores, cps, grasp_mask):
-        return scores, cps, grasp_mask
-    _raise_grasp_problems(jax.device_get(_grasp_stats(scores, cps, grasp_mask)))
-    return scores, cps, grasp_mask
+    return scores, cps, _mask_or_none(grasp_mask, g, "grasp_mask")
 
 
 def _raise_grasp_problems(st) -> None:
@@ -310,17 +328,23 @@ def check_points_std(points, std, point_mask=None):
 
     Invalid (padding) points may hold anything. Value checks run only on concrete arrays.
     """
+    points, std, point_mask = _cloud_arrays(points, std, point_mask)
+    point_mask = _or_all_valid(point_mask, points.shape[0])
+    if not _concrete(points, std, point_mask):
+        return points, std, point_mask
+    _raise_cloud_problems(jax.device_get(_cloud_stats(points, std, point_mask)))
+    return points, std, point_mask
+
+
+def _cloud_arrays(points, std, point_mask):
+    """float32 points (N, 3), std (N,) and bool mask (N,) or None; shapes checked."""
     points, std = _float(points, "points"), _float(std, "std")
     _shape(points, (None, 3), "points", "(N, 3)")
     n = points.shape[0]
     if n == 0:
         raise InputError("points: the cloud is empty")
     _shape(std, (n,), "std", f"({n},) for {n} points")
-    point_mask = _mask(point_mask, n, "point_mask")
-    if not _concrete(points, std, point_mask):
-        return points, std, point_mask
-    _raise_cloud_problems(jax.device_get(_cloud_stats(points, std, point_mask)))
-    return points, std, point_mask
+    return points, std, _mask_or_none(point_mask, n, "point_mask")
 
 
 def _raise_cloud_problems(st) -> None:
@@ -367,52 +391,29 @@ def rescore(
     if reduction not in REDUCTIONS:
         raise InputError(f"reduction: expected one of {REDUCTIONS}, got {reduction!r}")
     w = check_nonnegative(w_u, "w_u")
-    scores, cps = _float(scores, "scores"), _float(contact_points, "contact_points")
-    points, std = _float(points, "points"), _float(std, "std")
-    point_mask = None if point_mask is None else jnp.asarray(point_mask)
-    grasp_mask = None if grasp_mask is None else jnp.asarray(grasp_mask)
-    _check_shapes(scores, cps, points, std, point_mask, grasp_mask)
-    if not _concrete(scores, cps, points, std, point_mask, grasp_mask):
+    scores, cps, grasp_mask = _grasp_arrays(scores, contact_points, grasp_mask)
+    points, std, point_mask = _cloud_arrays(points, std, point_mask)
+    args = (scores, cps, points, std, jnp.float32(w), point_mask, grasp_mask)
+    if not _concrete(*args):
         g, n = scores.shape[0], points.shape[0]
-        return rescore_arrays(scores, cps, points, std, jnp.float32(w), _mask(point_mask, n, ""),
-                              _mask(grasp_mask, g, ""), reduction=reduction)  # fmt: skip
+        masks = _or_all_valid(point_mask, n), _or_all_valid(grasp_mask, g)
+        return rescore_arrays(*args[:5], *masks, reduction=reduction)
     # One call computes the checks' statistics and the result, and one transfer brings the
     # statistics to the host: on a GPU each separate call and transfer costs more than the
     # reduction itself.
-    grasp_st, cloud_st, result = _checked_rescore(
-        scores, cps, points, std, jnp.float32(w), point_mask, grasp_mask, reduction=reduction
-    )
+    grasp_st, cloud_st, result = _checked_rescore(*args, reduction=reduction)
     grasp_st, cloud_st = jax.device_get((grasp_st, cloud_st))
     _raise_grasp_problems(grasp_st)
     _raise_cloud_problems(cloud_st)
     return result
 
 
-def _check_shapes(scores, cps, points, std, point_mask, grasp_mask) -> None:
-    _shape(scores, (None,), "scores", "(G,)")
-    g = scores.shape[0]
-    if g == 0:
-        raise InputError("scores: no grasp given")
-    _shape(cps, (g, NUM_CONTACTS, 3), "contact_points", f"({g}, 8, 3) for {g} scores")
-    if grasp_mask is not None:
-        _shape(grasp_mask, (g,), "grasp_mask", f"({g},)")
-    _shape(points, (None, 3), "points", "(N, 3)")
-    n = points.shape[0]
-    if n == 0:
-        raise InputError("points: the cloud is empty")
-    _shape(std, (n,), "std", f"({n},) for {n} points")
-    if point_mask is not None:
-        _shape(point_mask, (n,), "point_mask", f"({n},)")
-
-
 @partial(jax.jit, static_argnames=("reduction",))
 def _checked_rescore(scores, cps, points, std, w_u, point_mask, grasp_mask, reduction: str):
-    """(grasp statistics, cloud statistics, RescoreResult) in one call; None masks: all valid."""
-    if grasp_mask is None:
-        grasp_mask = jnp.ones(scores.shape, bool)
-    if point_mask is None:
-        point_mask = jnp.ones(points.shape[:1], bool)
-    grasp_mask, point_mask = jnp.asarray(grasp_mask, bool), jnp.asarray(point_mask, bool)
+    """(grasp statistics, cloud statistics, RescoreResult) of checked arrays, in one call;
+    a None mask is all valid (built here, inside the call)."""
+    point_mask = _or_all_valid(point_mask, points.shape[0])
+    grasp_mask = _or_all_valid(grasp_mask, scores.shape[0])
     result = rescore_arrays(
         scores, cps, points, std, w_u, point_mask, grasp_mask, reduction=reduction
     )
