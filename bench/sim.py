@@ -245,6 +245,10 @@ def _caps(text: str) -> tuple[int, int]:
     return pairs, points
 
 
+def caps_label(caps: tuple[int, int]) -> str:
+    return "no caps" if caps == (-1, -1) else f"caps {caps[0]}:{caps[1]}"
+
+
 def with_caps(pairs: int, points: int):
     """The default SimConfig with MJX's contact caps set (-1: no cap)."""
     from jaxgrasp.sim.config import PhysicsConfig, SimConfig
@@ -321,7 +325,8 @@ def main() -> None:
         p.error("--caps applies to impl jax only")
     from jaxgrasp.sim.config import PhysicsConfig
 
-    default_caps = (PhysicsConfig().mjx_max_geom_pairs, PhysicsConfig().mjx_max_contact_points)
+    physics = PhysicsConfig()
+    default_caps = (physics.mjx_max_geom_pairs, physics.mjx_max_contact_points)
     a.caps = [default_caps if c is None else c for c in a.caps]
     if not 1 <= a.steps <= STEPS_PER_GRASP:
         p.error(f"--steps must be in 1..{STEPS_PER_GRASP}")
@@ -347,7 +352,7 @@ def main() -> None:
                                                   a.repeats, ls)  # fmt: skip
                     impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
                     if a.impl == "jax":
-                        impl += ", no caps" if caps == (-1, -1) else f", caps {caps[0]}:{caps[1]}"
+                        impl += f", {caps_label(caps)}"
                     rows.append((name, hulls, impl, n, comp, run, bad, reach))
                     if a.impl == "jax":
                         jax_runs[name, n, ls, caps] = run
@@ -375,10 +380,10 @@ def main() -> None:
     for (name, n, ls, caps), run in jax_runs.items():
         if ls == "mjx" and (name, n, "early", caps) in jax_runs:
             early = jax_runs[name, n, "early", caps]
-            print(f"\n{name}, {n} worlds, caps {caps[0]}:{caps[1]}: MJX's own line search / "
+            print(f"\n{name}, {n} worlds, {caps_label(caps)}: MJX's own line search / "
                   f"early exit = {run / early:.2f}x run time")  # fmt: skip
         if caps != (-1, -1) and (name, n, ls, (-1, -1)) in jax_runs:
-            print(f"\n{name}, {n} worlds, {ls} ls: no caps / caps {caps[0]}:{caps[1]} = "
+            print(f"\n{name}, {n} worlds, {ls} ls: no caps / {caps_label(caps)} = "
                   f"{jax_runs[name, n, ls, (-1, -1)] / run:.2f}x run time")  # fmt: skip
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
