@@ -16,6 +16,10 @@ Rows:
   Algorithm 1   `rescore.rescore` (the public call: input checks, then the jitted masked
                 reduction) and `rescore.rescore_arrays` (the jitted reduction alone) for each
                 --grasps count against the whole cloud.
+  --profile     after the table, a device profile (bench/devprof.py: kernels by name, time
+                per call) of each scorer's scoring call, and the GPD image parts timed apart
+                (volume counts, point channels in both per-pixel orders, LeNet; the cloud
+                has no camera, so no shadow channels).
   --image-batch N...  the gpd whole stage again with N grasp images per lax.map step (0: a
                 whole chunk in one vmap; CandidateConfig.image_batch) instead of the
                 backend's default (`pipeline.GPD_IMAGE_BATCH`: CPU 32, else a whole chunk).
@@ -41,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from cpu_load import cpu_busy, wait_for_quiet  # bench/cpu_load.py
+from devprof import device_profile  # bench/devprof.py
 
 from jaxgrasp.data.procedural import make_builtin
 from jaxgrasp.data.views import complete_cloud
@@ -162,6 +167,47 @@ def image_batch_rows(points, std, batches, config, timer, seed):
     return rows
 
 
+def gpd_parts_rows(points, normals, cands, model, timer, seed):
+    """The GPD scoring call's parts, each jitted call timed alone on the same hands."""
+    from jaxgrasp.grasp import gpd_image as gi
+    from jaxgrasp.grasp.gpd_net import gpd_score
+    from jaxgrasp.grasp.pipeline import _gpd_shadow_points, _padded
+
+    idx, _ = _padded(np.flatnonzero(np.asarray(cands.valid)))
+    hands = tuple(jnp.asarray(h)[idx] for h in (cands.rotations, cands.samples, cands.bottoms,
+                                               cands.centers))  # fmt: skip
+    mask = jnp.ones(points.shape[0], bool)
+    sh, shm = (jnp.asarray(x) for x in _gpd_shadow_points(points, None, jax.random.key(seed)))
+    g = int(hands[0].shape[0])
+    counts = partial(gi.volume_counts, points, mask, sh, shm, *hands, batch_size=min(g, 512))
+    (c_t, n_pts), rows = timer(lambda: counts()[0]), []
+    rows.append(("gpd parts: volume counts", g, *c_t, "one host sync"))
+    n_pts = np.asarray(n_pts)
+    real = gi._geometry_dtype(points, hands[0])
+    batch = min(gi.HAND_CHUNK, g)
+    for order in ("pixels", "points"):
+        def point_ch(h, n, order=order):
+            return gi._point_images(points, normals, mask, *h, gi.ImageGeometry(), batch, n, order,
+                                    real)  # fmt: skip
+        run = partial(gi._chunked, point_ch, n_pts, hands, gi.HAND_CHUNK, points.shape[0])
+        rows.append((f"gpd parts: point channels, order {order}", g, *timer(run)[0],
+                     f"{-(-g // gi.HAND_CHUNK)} chunks, largest volume {n_pts.max()} points"))
+    images = gi.hand_images(points, normals, mask, sh, shm, *hands, batch_size=None)
+    rows.append(("gpd parts: LeNet on the images", g,
+                 *timer(lambda: gpd_score(model, images))[0], "15 x 60 x 60 each"))  # fmt: skip
+    return rows
+
+
+def profile_text(points, normals, cands, models, seed, repeats: int = 3) -> str:
+    """Device profiles of each scorer's scoring call (`score_candidates`)."""
+    k_score = jax.random.split(jax.random.key(seed))[1]
+    out = []
+    for scorer, model in models.items():
+        call = partial(score_candidates, scorer, model, points, normals, cands, k_score)
+        out += [f"\n#### profile: scoring ({scorer})\n", device_profile(call, repeats)]
+    return "\n".join(out)
+
+
 def rescore_rows(points, std, grasp_counts, timer, seed):
     """Rows for Algorithm 1 alone: the public `rescore` and the jitted `rescore_arrays`."""
     rows, w_u = [], default_w_u("gpd")
@@ -216,6 +262,8 @@ def main() -> None:
     )
     p.add_argument("--image-batch", type=int, nargs="*", default=[],
                    help="the gpd stage again with these image batches (0: a chunk)")  # fmt: skip
+    p.add_argument("--profile", action="store_true",
+                   help="device profiles of the scoring calls and GPD's image parts")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     if a.repeats < 1 or a.points < 16 or a.samples < 1 or min(a.grasps) < 1:
@@ -230,6 +278,20 @@ def main() -> None:
     if a.image_batch:
         rows += image_batch_rows(points, std, a.image_batch, config, timer, a.seed)
     rows += rescore_rows(points, std, a.grasps, timer, a.seed)
+    extra = ""
+    if a.profile:
+        k_cand = jax.random.split(jax.random.key(a.seed))[0]
+        normals = estimate_cloud_normals(points, k=config.normals_k)
+        cands = grasp_candidates(points, normals, key=k_cand, config=config)
+        models = {}
+        for s in a.scorers:
+            try:
+                models[s] = load_scorer(s)
+            except InputError:
+                continue
+        if "gpd" in models:
+            rows += gpd_parts_rows(points, normals, cands, models["gpd"], timer, a.seed)
+        extra = profile_text(points, normals, cands, models, a.seed)
     busy_after = cpu_busy()
     print(f"grasp stage on `{a.object}`, {a.points} points; {dev.platform}: {dev.device_kind}; "
           f"JAX {jax.__version__}; {datetime.date.today().isoformat()}; median of {a.repeats} "
@@ -242,6 +304,8 @@ def main() -> None:
         target, met = _target(name, g, run, dev.device_kind)
         print(f"| {name} | {dev.device_kind} | {'' if g is None else g} | {comp:.2f} "
               f"| {run * 1e3:.3f} | {target} | {met} | {note} |")  # fmt: skip
+    if extra:
+        print(extra)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@
 
 Each (preset, dtype) runs in its own process so that its peak device memory is its own.
 --breakdown also times the encoder (FPS, grouping, DGCNN: once per cloud) and the vmapped
-decoder passes alone, each in its own jitted call.
+decoder passes alone, each in its own jitted call. --profile prints a device profile of the
+vmapped call (bench/devprof.py: its kernels by name, microseconds per call) after the table.
 Prints a markdown table: compile time apart, the median of --repeats timed calls
 (block_until_ready), the ratio sequential / vmapped, and the peak memory.
 Random weights: the arithmetic is the same as a trained network's.
@@ -21,7 +22,8 @@ import time
 from functools import partial
 
 
-def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = False) -> dict:
+def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = False,
+         profile: bool = False) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -87,6 +89,11 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
         jax.block_until_ready(dec(params, state, keys))  # compile both first
         parts["encode_ms"] = timed(lambda: enc(params, pts), repeats) * 1e3
         parts["decode_ms"] = timed(lambda: dec(params, state, keys), repeats) * 1e3
+    if profile:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from devprof import device_profile
+
+        parts["profile"] = device_profile(lambda: vmapped(graphdef, params, pts, keys), 3)
     stats = jax.devices()[0].memory_stats() or {}
     return {
         **parts,
@@ -113,20 +120,23 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--breakdown", action="store_true",
                    help="also time the encoder and the vmapped decoder passes alone")  # fmt: skip
+    p.add_argument("--profile", action="store_true",
+                   help="print a device profile of each vmapped call after the table")  # fmt: skip
     p.add_argument("--one", nargs=2, metavar=("PRESET", "DTYPE"), help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.one:
-        print(json.dumps(_one(a.one[0], a.one[1], a.passes, a.repeats, a.breakdown)))
+        print(json.dumps(_one(a.one[0], a.one[1], a.passes, a.repeats, a.breakdown,
+                              a.profile)))  # fmt: skip
         return
     print(f"{a.passes} passes, median of {a.repeats} calls")
     print("| preset | dtype | device | params (M) | compile (s) | vmapped (ms) | sequential (ms) "
           "| sequential / vmapped | complete() 20k pts (ms) | peak memory (MiB) |")  # fmt: skip
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
-    failed = 0
+    failed, profiles = 0, []
     for preset in a.presets:
         for dtype in a.dtypes:
             cmd = [sys.executable, __file__, "--one", preset, dtype, "--passes", str(a.passes),
-                   "--repeats", str(a.repeats)] + ["--breakdown"] * a.breakdown  # fmt: skip
+                   "--repeats", str(a.repeats)] + ["--breakdown"] * a.breakdown + ["--profile"] * a.profile  # fmt: skip
             out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
             if out.returncode:
                 print(out.stderr[-3000:], file=sys.stderr)
@@ -140,6 +150,11 @@ def main() -> None:
             if "encode_ms" in r:
                 print(f"|   breakdown: encoder {r['encode_ms']:.2f} ms, {a.passes} decoder passes "
                       f"{r['decode_ms']:.2f} ms |", flush=True)  # fmt: skip
+            if "profile" in r:
+                profiles.append(f"\n#### profile: {preset} {dtype}, {a.passes} vmapped passes\n\n"
+                                + r["profile"])  # fmt: skip
+    for text in profiles:
+        print(text)
     sys.exit(1 if failed else 0)
 
 
