@@ -136,7 +136,8 @@ def main() -> None:
     for preset in a.presets:
         for dtype in a.dtypes:
             cmd = [sys.executable, __file__, "--one", preset, dtype, "--passes", str(a.passes),
-                   "--repeats", str(a.repeats)] + ["--breakdown"] * a.breakdown + ["--profile"] * a.profile  # fmt: skip
+                   "--repeats", str(a.repeats)]  # fmt: skip
+            cmd += ["--breakdown"] * a.breakdown + ["--profile"] * a.profile
             out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
             if out.returncode:
                 print(out.stderr[-3000:], file=sys.stderr)
