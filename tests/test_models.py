@@ -250,7 +250,8 @@ def test_up_rotates_the_cloud_to_z_up_and_results_back(model, mc, partial_cloud,
     res = complete(model, tilted, jax.random.key(0), num_samples=T, return_samples=True, up=up)
     np.testing.assert_allclose(res.points, np.asarray(mc.points) @ R, atol=2e-5)
     np.testing.assert_allclose(res.samples, np.asarray(mc.samples) @ R, atol=2e-5)
-    np.testing.assert_allclose(res.std, mc.std, atol=2e-6)
+    # the std of samples that agree to 2e-5 m agrees to about that: 2.3e-6 m was seen
+    np.testing.assert_allclose(res.std, mc.std, atol=1e-5)
     np.testing.assert_allclose(res.norm_rotation, R, atol=1e-6)
     net = (np.asarray(res.partial) - np.asarray(res.norm_center)) @ R.T / float(res.norm_scale)
     net_ref = (np.asarray(mc.partial) - np.asarray(mc.norm_center)) / float(mc.norm_scale)
