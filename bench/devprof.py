@@ -49,9 +49,15 @@ def device_profile(fn, repeats: int = 3, top: int = 25, keep: str | None = None)
     files = sorted(glob.glob(os.path.join(out, "**", "*.xplane.pb"), recursive=True))
     if not files:
         return f"no trace written under {out}"
+    return summarise(_device_events(files[-1]), repeats, wall, top)
+
+
+def summarise(events, repeats: int, wall: float, top: int = 25) -> str:
+    """The markdown table of `device_profile` from (line, name, duration ns) events of
+    `repeats` calls that took `wall` seconds each."""
     by_line = defaultdict(float)
     total, count = defaultdict(float), defaultdict(int)
-    for line, name, ns in _device_events(files[-1]):
+    for line, name, ns in events:
         by_line[line] += ns
         # Stream lines hold the kernels and copies; the others ("XLA Modules", "XLA Ops",
         # "Steps", ...) repeat the same time under other names.
@@ -73,12 +79,12 @@ def device_profile(fn, repeats: int = 3, top: int = 25, keep: str | None = None)
     ]
     for name, ns in rows[:top]:
         short = name if len(name) <= 90 else name[:87] + "..."
-        text.append(f"| `{short}` | {count[name] / repeats:.0f} | {ns / repeats / 1e3:.1f} "
+        text.append(f"| `{short}` | {count[name] / repeats:g} | {ns / repeats / 1e3:.1f} "
                     f"| {ns / busy:.1%} |")  # fmt: skip
     rest = rows[top:]
     if rest:
         ns = sum(v for _, v in rest)
         n = sum(count[k] for k, _ in rest)
-        text.append(f"| {len(rest)} other names | {n / repeats:.0f} | {ns / repeats / 1e3:.1f} "
+        text.append(f"| {len(rest)} other names | {n / repeats:g} | {ns / repeats / 1e3:.1f} "
                     f"| {ns / busy:.1%} |")  # fmt: skip
     return "\n".join(text)
