@@ -555,6 +555,9 @@ def main() -> int:
                    "a long run's compiled shapes otherwise pile up in memory)")  # fmt: skip
     p.add_argument("--cache-only", action="store_true", help=argparse.SUPPRESS)  # a child's run
     args = p.parse_args()
+    from jaxgrasp.compile_cache import enable_compile_cache
+
+    enable_compile_cache()  # each object's child and each resumed run load what one compiled
     t0 = time.perf_counter()
     if len(args.objects) > 1 and not args.same_process:
         # One child per object still to do (its results are cached in --out), then the

@@ -10,6 +10,7 @@ import os
 import sys
 from collections.abc import Sequence
 
+from jaxgrasp.compile_cache import enable_compile_cache
 from jaxgrasp.errors import InputError
 
 EXIT_BAD_INPUT = 2
@@ -312,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    enable_compile_cache()
     try:
         return args.func(args)
     except InputError as e:

@@ -7,6 +7,11 @@ from pathlib import Path
 
 import pytest
 
+# The tests measure behaviour from fresh compiles and must not fill the user's cache folder:
+# the command line's persistent compilation cache (jaxgrasp.compile_cache) stays off here,
+# for this process and the command-line subprocesses it starts.
+os.environ.setdefault("JAXGRASP_JAX_CACHE", "off")
+
 
 def _require_env_dir(var: str, marker_file: str) -> Path:
     value = os.environ.get(var)
