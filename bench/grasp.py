@@ -121,7 +121,8 @@ def random_grasps(points, g: int, seed: int):
 
 def stage_rows(points, std, scorers, config, timer, seed):
     """Rows (name, G, compile s, run s, note): the whole stage per scorer, timed first from
-    cold (the first one compiles normals and candidates too), then its parts."""
+    cold (the first one compiles normals and candidates too), then its parts; and the loaded
+    scorers, normals and candidates those parts used."""
     k_cand, k_score = jax.random.split(jax.random.key(seed))  # as detect_grasps splits seed
     rows, models, n_valid = [], {}, 0
     for scorer in scorers:
@@ -145,7 +146,7 @@ def stage_rows(points, std, scorers, config, timer, seed):
     for scorer, model in models.items():
         score = partial(score_candidates, scorer, model, points, normals, cands, k_score)
         rows.append((f"scoring ({scorer})", n_valid, *timer(score)[0], "all valid candidates"))
-    return rows
+    return rows, models, normals, cands
 
 
 def image_batch_rows(points, std, batches, config, timer, seed):
@@ -179,7 +180,8 @@ def gpd_parts_rows(points, normals, cands, model, timer, seed):
     mask = jnp.ones(points.shape[0], bool)
     sh, shm = (jnp.asarray(x) for x in _gpd_shadow_points(points, None, jax.random.key(seed)))
     g = int(hands[0].shape[0])
-    counts = partial(gi.volume_counts, points, mask, sh, shm, *hands, batch_size=min(g, 512))
+    counts = partial(gi.volume_counts, points, mask, sh, shm, *hands,
+                     batch_size=min(g, gi.HAND_CHUNK))  # as hand_images counts a chunk
     (c_t, n_pts), rows = timer(lambda: counts()[0]), []
     rows.append(("gpd parts: volume counts", g, *c_t, "one host sync"))
     n_pts = np.asarray(n_pts)
@@ -274,21 +276,12 @@ def main() -> None:
     # Other jobs on a shared CPU skew CPU timings; on an accelerator only measure them.
     timer = Timer(a.repeats, a.max_busy, a.max_wait_s if dev.platform == "cpu" else 0.0)
     load = os.getloadavg()
-    rows = stage_rows(points, std, a.scorers, config, timer, a.seed)
+    rows, models, normals, cands = stage_rows(points, std, a.scorers, config, timer, a.seed)
     if a.image_batch:
         rows += image_batch_rows(points, std, a.image_batch, config, timer, a.seed)
     rows += rescore_rows(points, std, a.grasps, timer, a.seed)
     extra = ""
     if a.profile:
-        k_cand = jax.random.split(jax.random.key(a.seed))[0]
-        normals = estimate_cloud_normals(points, k=config.normals_k)
-        cands = grasp_candidates(points, normals, key=k_cand, config=config)
-        models = {}
-        for s in a.scorers:
-            try:
-                models[s] = load_scorer(s)
-            except InputError:
-                continue
         if "gpd" in models:
             rows += gpd_parts_rows(points, normals, cands, models["gpd"], timer, a.seed)
         extra = profile_text(points, normals, cands, models, a.seed)

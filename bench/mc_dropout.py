@@ -90,8 +90,7 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
         parts["encode_ms"] = timed(lambda: enc(params, pts), repeats) * 1e3
         parts["decode_ms"] = timed(lambda: dec(params, state, keys), repeats) * 1e3
     if profile:
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-        from devprof import device_profile
+        from devprof import device_profile  # bench/devprof.py, beside this script
 
         parts["profile"] = device_profile(lambda: vmapped(graphdef, params, pts, keys), 3)
     stats = jax.devices()[0].memory_stats() or {}

@@ -36,7 +36,7 @@ def enable_compile_cache() -> Path | None:
     choice = os.environ.get(ENV, "").strip()
     if choice.lower() in ("off", "0", "false", "no"):
         return None
-    theirs = os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir
+    theirs = jax.config.jax_compilation_cache_dir  # JAX reads JAX_COMPILATION_CACHE_DIR
     if theirs and not choice:
         return Path(theirs)
     path = Path(choice).expanduser() if choice else default_dir()

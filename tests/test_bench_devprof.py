@@ -1,18 +1,11 @@
 """bench/devprof.py: device events grouped by name, per call, largest first."""
 
-import importlib.util
-from pathlib import Path
-
 import jax.numpy as jnp
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "devprof.py"
+from scripts import load_script  # tests/scripts.py
 
 
 def load_devprof():
-    spec = importlib.util.spec_from_file_location("bench_devprof", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("bench/devprof.py", "bench_devprof")
 
 
 def test_summary_groups_stream_events_per_call():

@@ -1,21 +1,14 @@
 """bench/sim.py's sweep setup: computed once, kept in a file, read back unchanged."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
+from scripts import load_script  # tests/scripts.py
 
 from jaxgrasp.sim.config import PhysicsConfig, SimConfig
 from jaxgrasp.sim.scene import scene_for
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "sim.py"
-
 
 def load_bench():
-    spec = importlib.util.spec_from_file_location("bench_sim", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("bench/sim.py", "bench_sim")
 
 
 def test_sweep_setup_is_kept_and_reused(menagerie_root, tmp_path):

@@ -1,16 +1,11 @@
 """eval/table1.py's ranking, planner skip and statistics, on hand-made candidate sets."""
 
-import importlib.util
-from pathlib import Path
-
 import jax
 import numpy as np
 import pytest
+from scripts import load_script  # tests/scripts.py
 
-_PATH = Path(__file__).resolve().parents[1] / "eval" / "table1.py"
-_spec = importlib.util.spec_from_file_location("table1", _PATH)
-table1 = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(table1)
+table1 = load_script("eval/table1.py", "table1")
 
 K = table1.NUM_CANDIDATES
 
