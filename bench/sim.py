@@ -28,7 +28,9 @@ for each object, --sweep-trials settled placements x --sweep-grasps grasps each 
 accepts, as Table I executes only those: `sweep_grasps`), executed by
 `trials.execute_grasps` (IK, 2600 steps, outcome classification) with every --impl given,
 one after the other on the same grasps. The sweep's time is each impl's execution, compile
-included, which is what a fresh sweep costs; the setup (scene, settling, candidates and
+included, which is what a fresh sweep costs (MJX compiles every object's rollout ahead,
+XLA's compiles on parallel threads: --sweep-precompile ahead, or off to compile each at its
+first call); the setup (scene, settling, candidates and
 their feasibility: the perception stage's share of Table I) is printed apart, and
 --sweep-setup FILE keeps it for the next run. With several --impl, each grasp's outcome is
 compared with the first impl's. Target
@@ -160,19 +162,24 @@ def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str |
     return obj7, bad, grasps, feasible, seconds
 
 
-def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = None) -> None:
+def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = None,
+          precompile: bool = True) -> None:  # fmt: skip
     """Wall time of the Table I execution stage per object and impl, compile included.
 
     impl "c" skips the grasps that the plan refuses (unreachable, or touching at the
     pre-grasp) and "jax" pads them with a still arm (fixed shapes), as in eval/table1.py.
-    With several impls, each grasp's outcome is compared with the first impl's."""
+    With several impls, each grasp's outcome is compared with the first impl's. Every
+    object's setup comes first; then, with `precompile`, each MJX impl compiles all the
+    objects' rollouts at once (`trials.precompile_executions`: traced in turn, compiled on
+    parallel threads) and that wall time is part of the impl's sweep; without it, each
+    object compiles at its first rollout."""
     import jax
     import mujoco
 
     from jaxgrasp.sim.scene import scene_for
-    from jaxgrasp.sim.trials import execute_grasps
+    from jaxgrasp.sim.trials import execute_grasps, precompile_executions
 
-    rows, t_setup = [], 0.0
+    rows, t_setup, setups = [], 0.0, []
     t_all = {impl: 0.0 for impl in impls}
     agree = {impl: [0, 0] for impl in impls[1:]}  # same outcome as impls[0], grasps
     for name in objects:
@@ -183,8 +190,19 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
         t_setup += setup
         cached = "" if seconds else " (the scene; placements and grasps read from the file)"
         print(f"  {name}: setup {setup:.1f} s{cached}", flush=True)
-        first = None
+        setups.append((name, scene, obj7, bad, grasps, feasible, setup))
+    t_pre = {impl: 0.0 for impl in impls}
+    if precompile:
         for impl in impls:
+            if impl != "c":
+                t_pre[impl] = precompile_executions([(s[1], trials * per) for s in setups], impl)
+                t_all[impl] += t_pre[impl]
+                print(f"  {impl}: compiled the {len(setups)} objects' rollouts ahead in "
+                      f"{t_pre[impl]:.1f} s (traced in turn, compiled on parallel threads)",
+                      flush=True)  # fmt: skip
+    first_of = {}
+    for impl in impls:  # impl by impl: a GPU sweep's wall time is not shared with the CPU's
+        for name, scene, obj7, bad, grasps, feasible, setup in setups:
             t = time.perf_counter()
             ex = execute_grasps(scene, obj7, grasps, None, impl, settle_invalid=bad)
             wall = time.perf_counter() - t
@@ -195,9 +213,10 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
                          roll, float(o.success.mean())))  # fmt: skip
             causes = dict(Counter(o.cause[~o.success].astype(str).tolist()))
             same = ""
-            if first is None:
-                first = o.cause.astype(str)
+            if impl == impls[0]:
+                first_of[name] = o.cause.astype(str)
             else:
+                first = first_of[name]
                 hits = int((o.cause.astype(str) == first).sum())
                 agree[impl][0] += hits
                 agree[impl][1] += first.size
@@ -221,8 +240,9 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
     print(f"\nsetup (scenes, settling, candidates and their feasibility; not timed as the "
           f"sweep): {t_setup:.0f} s")  # fmt: skip
     for impl, total in t_all.items():
-        print(f"whole sweep, impl {impl}: {total:.0f} s ({total / 60:.1f} min): IK, compile, "
-              f"rollouts and outcomes of every grasp")  # fmt: skip
+        pre = f" (of which {t_pre[impl]:.0f} s compiling ahead)" if t_pre[impl] else ""
+        print(f"whole sweep, impl {impl}: {total:.0f} s ({total / 60:.1f} min){pre}: IK, "
+              f"compile, rollouts and outcomes of every grasp")  # fmt: skip
     if len(t_all) == 2:
         (i1, a), (i2, b) = t_all.items()
         print(f"impl {i2} took {b / a:.2f}x the wall time of impl {i1}")
@@ -305,6 +325,9 @@ def main() -> None:
                    help="--sweep: keep each object's settled placements and grasps in this "
                         "file and reuse them (the setup is computed once, e.g. on a CPU, and "
                         "the execution timed elsewhere on the same grasps)")  # fmt: skip
+    p.add_argument("--sweep-precompile", choices=["ahead", "off"], default="ahead",
+                   help="--sweep, MJX: compile every object's rollout ahead on parallel "
+                        "threads (ahead) or each at its first call (off)")  # fmt: skip
     a = p.parse_args()
     if a.sweep:
         from jaxgrasp.data.ycb import PAPER_OBJECTS
@@ -315,7 +338,7 @@ def main() -> None:
             p.error("--impl: each impl once")
 
         sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed,
-              a.sweep_setup)  # fmt: skip
+              a.sweep_setup, a.sweep_precompile == "ahead")  # fmt: skip
         return
     a.objects = a.objects or ["025_mug", "003_cracker_box"]
     if len(a.impl) != 1:

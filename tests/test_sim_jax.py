@@ -8,8 +8,9 @@ steps): the same scene, IK, controls and success rule as a full trial.
 import numpy as np
 import pytest
 
-from jaxgrasp.sim import trials
+from jaxgrasp.sim import engines, trials
 from jaxgrasp.sim.config import PhaseConfig, SimConfig, SuccessRule
+from jaxgrasp.sim.phases import schedule
 from jaxgrasp.sim.scene import scene_for
 
 SHORT = SimConfig(
@@ -32,7 +33,13 @@ def test_jax_and_c_give_the_same_outcome(menagerie_root):
     G = np.eye(4)
     G[:3, :3], G[:3, 3] = TOP_DOWN, [0.0, 0.0, 0.095]
     c = trials.execute_grasps(scene, obj, G[None, None], impl="c").outcomes
+    # MJX's rollout compiled ahead (as a sweep does); the execution then uses that executable
+    assert trials.precompile_executions([(scene, 1)], "c") == 0.0
+    assert trials.precompile_executions([(scene, 1)], "jax") > 0.0
+    run = engines._mjx_runner(scene, "jax", tuple(schedule(scene).ends.values()), "early")
+    assert list(run.compiled) == [(1, schedule(scene).total)]
     j = trials.execute_grasps(scene, obj, G[None, None], impl="jax").outcomes
+    assert run.jitted._cache_size() == 0  # nothing traced or compiled at the call
     assert c.success[0] and j.success[0]
     assert list(c.cause) == list(j.cause) == [None]
     np.testing.assert_allclose(j.lift, c.lift, atol=2e-3)
@@ -47,7 +54,6 @@ def test_early_exit_linesearch_gives_mjx_own_bits(menagerie_root):
     import jax
     from mujoco import mjx
 
-    from jaxgrasp.sim import engines
     from jaxgrasp.sim.arm import plan_grasps
     from jaxgrasp.sim.phases import grasp_controls
 

@@ -18,6 +18,7 @@ import contextlib
 import functools
 import os
 import sys
+import time
 from dataclasses import dataclass
 
 import mujoco
@@ -106,11 +107,15 @@ def _mjx_model(scene: Scene, impl: str):
     return mjx.put_model(scene.model, impl=impl)
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=16)  # a Table I sweep keeps its 10 scenes' runners
 def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: str = "early"):
     """A jitted (qpos0 (N, nq), qvel0 (N, nv), controls (N, T, nu)) -> (qpos (N, R, nq),
     qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps, traced (at its first
-    call for each shape) with the `linesearch` of `rollout`."""
+    call for each shape) with the `linesearch` of `rollout`.
+
+    `run.lower(n, steps)` traces it for n worlds and `steps` steps without compiling;
+    `run.compiled` holds executables compiled ahead by `precompile`, keyed by (n, steps),
+    which a call of those shapes uses instead of tracing again."""
     import jax
     import jax.numpy as jnp
 
@@ -149,12 +154,62 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: 
 
     jitted = jax.jit(jax.vmap(one))
     early = impl == "jax" and linesearch == "early"
+    compiled = {}
 
     def run(qpos0, qvel0, controls):
+        exe = compiled.get((qpos0.shape[0], controls.shape[1]))
+        if exe is not None:
+            return exe(qpos0, qvel0, controls)
         with early_exit_linesearch(early):  # jit traces inside the call, not before it
             return jitted(qpos0, qvel0, controls)
 
+    def lower(n: int, steps: int):
+        m, f32 = scene.model, jnp.float32
+        specs = (jax.ShapeDtypeStruct((n, m.nq), f32), jax.ShapeDtypeStruct((n, m.nv), f32),
+                 jax.ShapeDtypeStruct((n, steps, m.nu), f32))  # fmt: skip
+        with early_exit_linesearch(early):
+            return jitted.lower(*specs)
+
+    run.jitted, run.lower, run.compiled = jitted, lower, compiled
     return run
+
+
+def precompile(jobs, impl: str = "jax", linesearch: str = "early",
+               workers: int | None = None) -> float:  # fmt: skip
+    """Compile the rollouts of several scenes ahead of their first call, in parallel.
+
+    jobs: (scene, worlds, record) triples, record as `rollout` takes it (its last step is
+    the rollout's length). Each is traced in turn (Python), then XLA compiles them on
+    `workers` threads (default: one per job, at most the CPU count); XLA releases the GIL
+    while it compiles, so a sweep over objects pays about its longest compile instead of
+    their sum. The later `rollout` calls of exactly those shapes use these executables.
+    impl "c" has nothing to compile. Returns the wall seconds.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    check_impl(impl)
+    if linesearch not in LINESEARCHES:
+        raise ValueError(f"linesearch must be one of {LINESEARCHES}, got {linesearch!r}")
+    t = time.perf_counter()
+    if impl == "c":
+        return 0.0
+    todo = []
+    for scene, n, record in jobs:
+        record = tuple(int(r) for r in record)
+        run = _mjx_runner(scene, impl, record, linesearch)
+        key = (int(n), record[-1])
+        if key not in run.compiled:
+            todo.append((run, key, run.lower(*key)))
+    if todo:
+
+        def build(job):
+            run, key, low = job
+            run.compiled[key] = low.compile()
+
+        n_threads = workers or min(len(todo), os.cpu_count() or 1)
+        with ThreadPoolExecutor(max(1, n_threads)) as pool:
+            list(pool.map(build, todo))
+    return time.perf_counter() - t
 
 
 def _while_loop(cond_fun, body_fun, init_val, max_iter):

@@ -184,6 +184,21 @@ def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
     return Execution(outcomes, plan, (B, G), seconds)
 
 
+def precompile_executions(jobs, impl: str = "jax") -> float:
+    """Compile ahead, in parallel, the rollouts that `execute_grasps` will run: jobs are
+    (scene, B * G) pairs, the grasp count of each later call (impl "jax"/"warp" simulate
+    every row, padded or not, so the shapes are known before planning). Returns the wall
+    seconds (0 for impl "c")."""
+    check_impl(impl)
+    if impl == "c":
+        return 0.0
+    out = []
+    for scene, rows in jobs:
+        sch = schedule(scene)
+        out.append((scene, int(rows), [sch.ends[p] for p in PHASES]))
+    return engines.precompile(out, impl)
+
+
 @dataclass(frozen=True)
 class TrialsResult:
     """B trials x G grasps of one object. outcomes / plan: flattened (B * G,) rows, trial-major.
