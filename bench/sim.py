@@ -37,6 +37,9 @@ compared with the first impl's. Target
 (issue brief): the whole sweep (10 objects x 10 trials x 30 grasps) under 3 minutes on one
 H100, compile included.
 
+--compile times only that MJX compile, for the --objects one after another and then all
+on parallel threads, side by side in one run.
+
 --c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
 the same run, so the ratio is measured side by side. Target (issue brief): >= 300 k
 env-steps/s at 4096 worlds with a YCB object on an H100.
@@ -251,6 +254,68 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
               f"{hits} of {n} grasps ({hits / max(n, 1):.1%})")  # fmt: skip
 
 
+def compile_ahead(objects, rows: int, impl: str) -> None:
+    """The MJX compile of the sweep's execution rollouts (rows worlds x 2600 steps per
+    object), side by side in one run: every object traced (`run.lower`) and compiled one
+    after another; then JAX's in-memory caches cleared, every object traced again and
+    compiled all together on threads (`engines.precompile`'s way). JAX's persistent cache
+    is off here, so each compile is XLA's own."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import jax
+    import mujoco
+
+    from jaxgrasp.sim import engines
+    from jaxgrasp.sim.phases import schedule
+    from jaxgrasp.sim.scene import scene_for
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    scenes = [scene_for(name) for name in objects]
+
+    def lower_all():
+        out = []
+        for scene in scenes:
+            record = tuple(schedule(scene).ends.values())
+            run = engines._mjx_runner(scene, impl, record, "early")
+            t = time.perf_counter()
+            out.append((run.lower(rows, record[-1]), time.perf_counter() - t))
+        return out
+
+    def build(low):
+        t = time.perf_counter()
+        low.compile()
+        return time.perf_counter() - t
+
+    first = lower_all()
+    t = time.perf_counter()
+    alone = [build(low) for low, _ in first]
+    serial = time.perf_counter() - t
+    print(f"  traced in {sum(s for _, s in first):.1f} s, compiled one after another in "
+          f"{serial:.1f} s", flush=True)  # fmt: skip
+    jax.clear_caches()
+    engines._mjx_runner.cache_clear()
+    second = lower_all()
+    threads = min(len(scenes), os.cpu_count() or 1)
+    t = time.perf_counter()
+    with ThreadPoolExecutor(threads) as pool:
+        beside = list(pool.map(build, [low for low, _ in second]))
+    threaded = time.perf_counter() - t
+    print(
+        f"\nMJX execution rollouts ({rows} worlds x {STEPS_PER_GRASP} steps), impl {impl} on "
+        f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPU threads; MuJoCo "
+        f"{mujoco.__version__}, JAX {jax.__version__}; {datetime.date.today().isoformat()}\n"
+    )
+    print("| object | hulls | trace (s) | compile alone (s) | compile beside the others (s) |")
+    print("|---|---:|---:|---:|---:|")
+    for scene, (_, traced), a, b in zip(scenes, first, alone, beside, strict=True):
+        print(f"| {scene.obj.name} | {len(scene.obj.hulls)} | {traced:.1f} | {a:.1f} | {b:.1f} |")
+    traced = sum(s for _, s in second)
+    print(
+        f"\ntraced in turn {traced:.1f} s (second time); compiled one after another "
+        f"{serial:.1f} s, on {threads} threads {threaded:.1f} s ({serial / threaded:.2f}x)"
+    )
+
+
 def _caps(text: str) -> tuple[int, int]:
     """--caps value: "off" (-1:-1) or PAIRS:POINTS (MJX's max_geom_pairs and
     max_contact_points)."""
@@ -328,7 +393,22 @@ def main() -> None:
     p.add_argument("--sweep-precompile", choices=["ahead", "off"], default="ahead",
                    help="--sweep, MJX: compile every object's rollout ahead on parallel "
                         "threads (ahead) or each at its first call (off)")  # fmt: skip
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="time only the MJX compile of the sweep's execution rollouts, one "
+        "object after another and all on threads, side by side (--objects, "
+        "default the paper's 10; --sweep-trials x --sweep-grasps worlds)",
+    )
     a = p.parse_args()
+    if a.compile:
+        from jaxgrasp.data.ycb import PAPER_OBJECTS
+
+        if a.impl == ["c"] or len(a.impl) != 1:
+            p.error("--compile: one MJX impl (jax or warp)")
+        compile_ahead(a.objects or list(PAPER_OBJECTS), a.sweep_trials * a.sweep_grasps,
+                      a.impl[0])  # fmt: skip
+        return
     if a.sweep:
         from jaxgrasp.data.ycb import PAPER_OBJECTS
 
