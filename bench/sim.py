@@ -37,8 +37,9 @@ compared with the first impl's. Target
 (issue brief): the whole sweep (10 objects x 10 trials x 30 grasps) under 3 minutes on one
 H100, compile included.
 
---compile times only that MJX compile, for the --objects one after another and then all
-on parallel threads, side by side in one run.
+--compile times only that MJX compile, side by side in one run: each of the --objects with
+MJX's per-mesh collision groups and with its hulls batched (`PhysicsConfig.
+mjx_batch_hulls`, `sim.hull_batch`), then all of them batched on parallel threads.
 
 --c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
 the same run, so the ratio is measured side by side. Target (issue brief): >= 300 k
@@ -256,64 +257,72 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
 
 def compile_ahead(objects, rows: int, impl: str) -> None:
     """The MJX compile of the sweep's execution rollouts (rows worlds x 2600 steps per
-    object), side by side in one run: every object traced (`run.lower`) and compiled one
-    after another; then JAX's in-memory caches cleared, every object traced again and
-    compiled all together on threads (`engines.precompile`'s way). JAX's persistent cache
-    is off here, so each compile is XLA's own."""
+    object), side by side in one run: each object traced (`run.lower`) and compiled alone
+    with MJX's per-mesh collision groups and with its hulls batched
+    (`PhysicsConfig.mjx_batch_hulls`); then, batched, every object traced in turn and all
+    compiled together on threads (`engines.precompile`'s way). JAX's in-memory caches are
+    cleared between, and its persistent cache is off, so each compile is XLA's own."""
+    import dataclasses
     from concurrent.futures import ThreadPoolExecutor
 
     import jax
     import mujoco
 
     from jaxgrasp.sim import engines
+    from jaxgrasp.sim.config import SimConfig
     from jaxgrasp.sim.phases import schedule
     from jaxgrasp.sim.scene import scene_for
 
     jax.config.update("jax_enable_compilation_cache", False)
-    scenes = [scene_for(name) for name in objects]
+    base = SimConfig()
+    configs = {batch: dataclasses.replace(base, physics=dataclasses.replace(
+        base.physics, mjx_batch_hulls=batch)) for batch in (False, True)}  # fmt: skip
 
-    def lower_all():
-        out = []
-        for scene in scenes:
-            record = tuple(schedule(scene).ends.values())
-            run = engines._mjx_runner(scene, impl, record, "early")
-            t = time.perf_counter()
-            out.append((run.lower(rows, record[-1]), time.perf_counter() - t))
-        return out
+    def lower(scene):
+        record = tuple(schedule(scene).ends.values())
+        run = engines._mjx_runner(scene, impl, record, "early")
+        t = time.perf_counter()
+        return run.lower(rows, record[-1]), time.perf_counter() - t
 
     def build(low):
         t = time.perf_counter()
         low.compile()
         return time.perf_counter() - t
 
-    first = lower_all()
-    t = time.perf_counter()
-    alone = [build(low) for low, _ in first]
-    serial = time.perf_counter() - t
-    print(f"  traced in {sum(s for _, s in first):.1f} s, compiled one after another in "
-          f"{serial:.1f} s", flush=True)  # fmt: skip
-    jax.clear_caches()
-    engines._mjx_runner.cache_clear()
-    second = lower_all()
-    threads = min(len(scenes), os.cpu_count() or 1)
+    table = []
+    for name in objects:
+        row = [name, None]
+        for batch in (False, True):
+            scene = scene_for(name, configs[batch])
+            row[1] = len(scene.obj.hulls)
+            low, traced = lower(scene)
+            row += [traced, build(low)]
+            jax.clear_caches()
+            engines._mjx_runner.cache_clear()
+        table.append(row)
+        print(f"  {name}: per-mesh {row[2]:.1f} + {row[3]:.1f} s, batched {row[4]:.1f} + "
+              f"{row[5]:.1f} s (trace + compile)", flush=True)  # fmt: skip
+    lows = [lower(scene_for(name, configs[True])) for name in objects]
+    threads = min(len(objects), os.cpu_count() or 1)
     t = time.perf_counter()
     with ThreadPoolExecutor(threads) as pool:
-        beside = list(pool.map(build, [low for low, _ in second]))
+        list(pool.map(build, [low for low, _ in lows]))
     threaded = time.perf_counter() - t
-    print(
-        f"\nMJX execution rollouts ({rows} worlds x {STEPS_PER_GRASP} steps), impl {impl} on "
-        f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPU threads; MuJoCo "
-        f"{mujoco.__version__}, JAX {jax.__version__}; {datetime.date.today().isoformat()}\n"
-    )
-    print("| object | hulls | trace (s) | compile alone (s) | compile beside the others (s) |")
-    print("|---|---:|---:|---:|---:|")
-    for scene, (_, traced), a, b in zip(scenes, first, alone, beside, strict=True):
-        print(f"| {scene.obj.name} | {len(scene.obj.hulls)} | {traced:.1f} | {a:.1f} | {b:.1f} |")
-    traced = sum(s for _, s in second)
-    print(
-        f"\ntraced in turn {traced:.1f} s (second time); compiled one after another "
-        f"{serial:.1f} s, on {threads} threads {threaded:.1f} s ({serial / threaded:.2f}x)"
-    )
+    print(f"\nMJX execution rollouts ({rows} worlds x {STEPS_PER_GRASP} steps), impl {impl} on "
+          f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPU threads; MuJoCo "
+          f"{mujoco.__version__}, JAX {jax.__version__}; {datetime.date.today().isoformat()}\n")
+    print("| object | hulls | per-mesh trace (s) | per-mesh compile (s) | batched trace (s) "
+          "| batched compile (s) | per-mesh / batched |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, hulls, t1, c1, t2, c2 in table:
+        print(f"| {name} | {hulls} | {t1:.1f} | {c1:.1f} | {t2:.1f} | {c2:.1f} "
+              f"| {(t1 + c1) / (t2 + c2):.2f}x |")  # fmt: skip
+    tot = [sum(r[k] for r in table) for k in range(2, 6)]
+    print(f"\nall objects, trace + compile one after another: per-mesh {tot[0] + tot[1]:.1f} s, "
+          f"batched {tot[2] + tot[3]:.1f} s ({(tot[0] + tot[1]) / (tot[2] + tot[3]):.2f}x); "
+          f"batched, traced in turn ({sum(x for _, x in lows):.1f} s) and compiled on "
+          f"{threads} threads: {threaded:.1f} s of compile against {tot[3]:.1f} s one after "
+          f"another ({tot[3] / threaded:.2f}x)")  # fmt: skip
 
 
 def _caps(text: str) -> tuple[int, int]:
@@ -396,9 +405,9 @@ def main() -> None:
     p.add_argument(
         "--compile",
         action="store_true",
-        help="time only the MJX compile of the sweep's execution rollouts, one "
-        "object after another and all on threads, side by side (--objects, "
-        "default the paper's 10; --sweep-trials x --sweep-grasps worlds)",
+        help="time only the MJX compile of the sweep's execution rollouts, per-mesh and "
+        "batched hulls, then all batched on threads, side by side (--objects, default "
+        "the paper's 10; --sweep-trials x --sweep-grasps worlds)",
     )
     a = p.parse_args()
     if a.compile:

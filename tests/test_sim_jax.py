@@ -84,3 +84,77 @@ def test_early_exit_linesearch_gives_mjx_own_bits(menagerie_root):
         np.testing.assert_array_equal(getattr(early, f), getattr(mjx_own, f))
     assert np.isfinite(early.qpos).all() and not early.invalid.any()
     assert np.abs(early.qvel).max() > 1e-3  # the worlds move: pads and object in contact
+
+
+def _three_piece_block():
+    """A 6 x 5 x 8 cm block in three convex pieces side by side along x, of 8, 12 and 6
+    vertices (a box, a box with a chamfered top, a wedge): hulls of unequal sizes, one under
+    the box's 8 vertices (MJX swaps that box-mesh pair)."""
+    import trimesh
+
+    from jaxgrasp.sim.objects import sim_object_from_hulls
+
+    w, h = 0.025, 0.04
+
+    def prism(x0, x1, top_inset=0.0):
+        lo = [[x, y, -h] for x in (x0, x1) for y in (-w, w)]
+        if not top_inset:
+            return np.array(lo + [[x, y, h] for x in (x0, x1) for y in (-w, w)])
+        mid = [[x, y, h - 0.01] for x in (x0, x1) for y in (-w, w)]
+        top = [[x, y, h] for x in (x0, x1) for y in (-w + top_inset, w - top_inset)]
+        return np.array(lo + mid + top)
+
+    wedge = np.array([[x, y, z] for y in (-w, w) for x, z in ((0.01, -h), (0.03, -h),
+                                                               (0.01, h))])  # fmt: skip
+    hulls = [prism(-0.03, -0.01), prism(-0.01, 0.01, top_inset=0.008), wedge]
+    mesh = trimesh.util.concatenate([trimesh.convex.convex_hull(v) for v in hulls])
+    return sim_object_from_hulls("three_pieces", mesh, hulls)
+
+
+@pytest.mark.slow
+def test_batched_hulls_give_mjx_own_contacts(menagerie_root):
+    """MJX's collision with the object's hulls batched (one call per collision function)
+    gives MJX's per-mesh contacts, in MJX's order, on states of a real pinch and lift."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver as cd
+
+    from jaxgrasp.sim import hull_batch
+    from jaxgrasp.sim.arm import plan_grasps
+    from jaxgrasp.sim.phases import grasp_controls
+    from jaxgrasp.sim.scene import build_scene
+
+    scene = build_scene(_three_piece_block(), SHORT)
+    T = np.eye(4)
+    T[2, 3] = 0.04 + trials.SETTLE_DROP
+    obj, _ = trials.settle(scene, T[None], impl="c")
+    G = np.eye(4)
+    G[:3, :3], G[:3, 3] = TOP_DOWN, obj[0, :3] + [0.0, 0.0, 0.015]
+    plan = plan_grasps(scene, G[None])
+    ctrl = grasp_controls(scene, plan)
+    q0 = trials.scene_qpos(scene, plan.q_pre, obj)
+    ends = list(schedule(scene).ends.values())
+    out = engines.rollout(scene, q0, np.zeros((1, scene.model.nv)), ctrl, ends)
+    qpos = jnp.asarray(out.qpos[0], jnp.float32)  # after each phase: pads on the pieces
+
+    mx = engines._mjx_model(scene, "jax")
+    keys = list(cd._geom_groups(mx))
+    plan_ = hull_batch._plan(mx, keys, cd)
+    assert len({tag for tag, _, _ in plan_.values()}) == 3  # plane, capsule and box pairs
+    assert len(plan_) == 3 * 3 - 1  # every hull group but the wedge's box pair (alone)
+
+    def contacts(q):
+        d = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q))
+        c = cd.collision(mx, d)._impl.contact
+        return c.dist, c.pos, c.frame, c.geom
+
+    own = jax.jit(jax.vmap(contacts))(qpos)
+    with hull_batch.batched_hulls():
+        batched = jax.jit(jax.vmap(contacts))(qpos)
+    np.testing.assert_array_equal(batched[3], own[3])  # the same pairs in the same slots
+    for a, b in zip(batched[:3], own[:3], strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    geom = np.asarray(own[3])
+    pads = np.isin(geom, scene.pad_geoms).any(axis=-1) & (np.asarray(own[0]) < 0)
+    assert pads.any()  # the comparison covers pad contacts on the pieces

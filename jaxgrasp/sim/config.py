@@ -63,6 +63,10 @@ class PhysicsConfig:
       grasp, early line search) they stepped 3.9x faster than no caps (291 k against 75 k
       env-steps/s), and with them MJX gave the C engine's outcome on 48 of 48 whole grasp
       executions (box, cracker box, mug: README, "Simulation").
+    mjx_batch_hulls: MJX only: collide every robot geom type with all of the object's hulls
+      in one call instead of one call per hull (`sim.hull_batch`): the same pairs, caps and
+      contact order as MJX's per-mesh groups, the contacts equal to float32 rounding, with
+      3 collision calls in place of 3 per hull to trace and compile.
     gravcomp: gravity compensation of the robot's own bodies, as Kinova's low-level
       controller does; without it the kp = 2000 servos sag ~0.01 rad under the arm's weight
       (~8 mm at the tool). The held object's weight is not compensated.
@@ -82,6 +86,7 @@ class PhysicsConfig:
     min_mass: float = 0.01
     mjx_max_geom_pairs: int = 8
     mjx_max_contact_points: int = 32
+    mjx_batch_hulls: bool = True
     gravcomp: bool = True
 
     def __post_init__(self):

@@ -26,6 +26,7 @@ import numpy as np
 
 from jaxgrasp.errors import InputError
 from jaxgrasp.sim.config import check_impl
+from jaxgrasp.sim.hull_batch import batched_hulls
 from jaxgrasp.sim.scene import Scene
 
 _C_CHUNK = 32  # worlds per mujoco.rollout call: bounds the (chunk, T, nstate) state buffer
@@ -111,7 +112,9 @@ def _mjx_model(scene: Scene, impl: str):
 def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: str = "early"):
     """A jitted (qpos0 (N, nq), qvel0 (N, nv), controls (N, T, nu)) -> (qpos (N, R, nq),
     qvel (N, R, nv), bad (N,)): vmap over worlds of a scan over steps, traced (at its first
-    call for each shape) with the `linesearch` of `rollout`.
+    call for each shape) with the `linesearch` of `rollout` and, for impl "jax" with
+    `PhysicsConfig.mjx_batch_hulls`, the object's hulls collided in one call per function
+    (`hull_batch.batched_hulls`).
 
     `run.lower(n, steps)` traces it for n worlds and `steps` steps without compiling;
     `run.compiled` holds executables compiled ahead by `precompile`, keyed by (n, steps),
@@ -156,18 +159,26 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: 
     early = impl == "jax" and linesearch == "early"
     compiled = {}
 
+    batch = impl == "jax" and scene.config.physics.mjx_batch_hulls
+
+    def tracing():  # jit traces inside the call, not before it
+        stack = contextlib.ExitStack()
+        stack.enter_context(early_exit_linesearch(early))
+        stack.enter_context(batched_hulls(batch))
+        return stack
+
     def run(qpos0, qvel0, controls):
         exe = compiled.get((qpos0.shape[0], controls.shape[1]))
         if exe is not None:
             return exe(qpos0, qvel0, controls)
-        with early_exit_linesearch(early):  # jit traces inside the call, not before it
+        with tracing():
             return jitted(qpos0, qvel0, controls)
 
     def lower(n: int, steps: int):
         m, f32 = scene.model, jnp.float32
         specs = (jax.ShapeDtypeStruct((n, m.nq), f32), jax.ShapeDtypeStruct((n, m.nv), f32),
                  jax.ShapeDtypeStruct((n, steps, m.nu), f32))  # fmt: skip
-        with early_exit_linesearch(early):
+        with tracing():
             return jitted.lower(*specs)
 
     run.jitted, run.lower, run.compiled = jitted, lower, compiled
