@@ -78,7 +78,8 @@ def _stack(convex, ids) -> dict[str, np.ndarray]:
 
 
 def _plan(m, keys, cd):
-    """{key: (bucket, mesh id)} for the groups to batch; {} when there is nothing to gain."""
+    """{key: (tag, bucket, mesh id)} of the groups to batch, those of a tag (function,
+    mesh side, other geom's data id, condim, swap) together: only tags of several groups."""
     from mujoco.mjx._src.types import GeomType
 
     mesh, hfield = int(GeomType.MESH), int(GeomType.HFIELD)
@@ -95,10 +96,11 @@ def _plan(m, keys, cd):
         if fn is None:
             continue
         mid = int(key.data_ids[side])
-        small = int(types[1 - side] == int(GeomType.BOX)) and (
+        # a box against a mesh of fewer vertices runs swapped in MJX: a bucket of its own
+        small = types[1 - side] == int(GeomType.BOX) and (
             np.asarray(convex[mid].vert).shape[0] < _BOX_VERTS
         )
-        tag = (types, side, int(key.data_ids[1 - side]), int(key.condim), bool(small))
+        tag = (types, side, int(key.data_ids[1 - side]), int(key.condim), small)
         out[key] = (tag, _Bucket(types, side, fn, int(wrapped.ncon)), mid)
     by_tag = {}
     for key, (tag, _, _) in out.items():
