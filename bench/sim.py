@@ -22,6 +22,9 @@ with MJX's own fixed-length scan of ls_iterations steps, on the same worlds.
 --caps off 8:32 times MJX without and with its contact caps (`PhysicsConfig.
 mjx_max_geom_pairs` : `mjx_max_contact_points`, 8:32 by default) on the same worlds (impl
 jax only; without --caps, the default caps).
+--hulls batched per-mesh times MJX with the object's hulls collided in one call per
+function (the default, `PhysicsConfig.mjx_batch_hulls`) and in MJX's own one call per hull,
+on the same worlds.
 --sweep times the simulation half of Table I instead (eval/table1.py's execution stage):
 for each object, --sweep-trials settled placements x --sweep-grasps grasps each (6 methods x
 5 ranks = 30 by default; here antipodal candidates on the object's mesh that the planner
@@ -50,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import os
 import statistics
 import time
@@ -343,11 +347,13 @@ def caps_label(caps: tuple[int, int]) -> str:
     return "no caps" if caps == (-1, -1) else f"caps {caps[0]}:{caps[1]}"
 
 
-def with_caps(pairs: int, points: int):
-    """The default SimConfig with MJX's contact caps set (-1: no cap)."""
+def with_caps(pairs: int, points: int, batch_hulls: bool = True):
+    """The default SimConfig with MJX's contact caps set (-1: no cap) and its hulls batched
+    or not (`PhysicsConfig.mjx_batch_hulls`)."""
     from jaxgrasp.sim.config import PhysicsConfig, SimConfig
 
-    physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points)
+    physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points,
+                            mjx_batch_hulls=batch_hulls)  # fmt: skip
     return SimConfig(physics=physics)
 
 
@@ -387,6 +393,10 @@ def main() -> None:
                    help="impl jax: MJX contact caps PAIRS:POINTS, or off; several are timed "
                         "side by side on the same worlds (default: PhysicsConfig's, "
                         "8:32)")  # fmt: skip
+    p.add_argument("--hulls", nargs="+", default=["batched"], choices=["batched", "per-mesh"],
+                   help="impl jax: the object's hulls collided in one call per function "
+                        "(batched, PhysicsConfig.mjx_batch_hulls) and/or in MJX's one call "
+                        "per hull, timed side by side on the same worlds")  # fmt: skip
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
@@ -421,8 +431,8 @@ def main() -> None:
     if a.sweep:
         from jaxgrasp.data.ycb import PAPER_OBJECTS
 
-        if a.caps != [None]:
-            p.error("--caps: the sweep runs MJX with the default caps (PhysicsConfig)")
+        if a.caps != [None] or a.hulls != ["batched"]:
+            p.error("--caps, --hulls: the sweep runs MJX with PhysicsConfig's defaults")
         if len(set(a.impl)) != len(a.impl):
             p.error("--impl: each impl once")
 
@@ -435,6 +445,8 @@ def main() -> None:
     a.impl = a.impl[0]
     if a.impl != "jax" and a.caps != [None]:
         p.error("--caps applies to impl jax only")
+    if a.impl != "jax" and a.hulls != ["batched"]:
+        p.error("--hulls applies to impl jax only")
     from jaxgrasp.sim.config import PhysicsConfig
 
     physics = PhysicsConfig()
@@ -457,17 +469,18 @@ def main() -> None:
         qpos0, ctrl, _, reach = make_worlds(scene, max(a.worlds + [a.c_worlds]), a.placements,
                                             a.seed)  # fmt: skip
         for n in a.worlds:
-            for caps in a.caps:
-                capped = scene if caps == default_caps else scene_for(name, with_caps(*caps))
+            for caps, hm in itertools.product(a.caps, a.hulls):
+                same = caps == default_caps and hm == "batched"
+                capped = scene if same else scene_for(name, with_caps(*caps, hm == "batched"))
                 for ls in a.linesearch if a.impl == "jax" else ["early"]:
                     comp, run, bad = time_rollout(capped, qpos0[:n], ctrl[:n], a.steps, a.impl,
                                                   a.repeats, ls)  # fmt: skip
                     impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
                     if a.impl == "jax":
-                        impl += f", {caps_label(caps)}"
+                        impl += f", {caps_label(caps)}, {hm} hulls"
                     rows.append((name, hulls, impl, n, comp, run, bad, reach))
                     if a.impl == "jax":
-                        jax_runs[name, n, ls, caps] = run
+                        jax_runs[name, n, ls, caps, hm] = run
                     print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s",
                           flush=True)  # fmt: skip
         if a.c_worlds:
@@ -489,14 +502,17 @@ def main() -> None:
         ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
         print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
               f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
-    for (name, n, ls, caps), run in jax_runs.items():
-        if ls == "mjx" and (name, n, "early", caps) in jax_runs:
-            early = jax_runs[name, n, "early", caps]
-            print(f"\n{name}, {n} worlds, {caps_label(caps)}: MJX's own line search / "
-                  f"early exit = {run / early:.2f}x run time")  # fmt: skip
-        if caps != (-1, -1) and (name, n, ls, (-1, -1)) in jax_runs:
-            print(f"\n{name}, {n} worlds, {ls} ls: no caps / {caps_label(caps)} = "
-                  f"{jax_runs[name, n, ls, (-1, -1)] / run:.2f}x run time")  # fmt: skip
+    for (name, n, ls, caps, hm), run in jax_runs.items():
+        if ls == "mjx" and (name, n, "early", caps, hm) in jax_runs:
+            early = jax_runs[name, n, "early", caps, hm]
+            print(f"\n{name}, {n} worlds, {caps_label(caps)}, {hm} hulls: MJX's own line "
+                  f"search / early exit = {run / early:.2f}x run time")  # fmt: skip
+        if caps != (-1, -1) and (name, n, ls, (-1, -1), hm) in jax_runs:
+            print(f"\n{name}, {n} worlds, {ls} ls, {hm} hulls: no caps / {caps_label(caps)} = "
+                  f"{jax_runs[name, n, ls, (-1, -1), hm] / run:.2f}x run time")  # fmt: skip
+        if hm == "batched" and (name, n, ls, caps, "per-mesh") in jax_runs:
+            print(f"\n{name}, {n} worlds, {ls} ls, {caps_label(caps)}: per-mesh / batched "
+                  f"hulls = {jax_runs[name, n, ls, caps, 'per-mesh'] / run:.2f}x run time")
     reach = {r[0]: r[7] for r in rows}
     print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
 
