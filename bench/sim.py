@@ -86,7 +86,7 @@ def top_grasp(scene, obj7) -> np.ndarray:
 def make_worlds(scene, n: int, placements: int, seed: int):
     """(qpos0 (n, nq), controls (n, T, nu), record) of n grasp executions."""
     from jaxgrasp.sim.arm import plan_grasps
-    from jaxgrasp.sim.phases import PHASES, grasp_controls, schedule
+    from jaxgrasp.sim.phases import grasp_controls, schedule
     from jaxgrasp.sim.trials import random_placement, scene_qpos, settle
 
     rng = np.random.default_rng(seed)
@@ -100,7 +100,7 @@ def make_worlds(scene, n: int, placements: int, seed: int):
     ctrl = grasp_controls(scene, plan)[idx]
     qpos0 = scene_qpos(scene, plan.q_pre[idx], obj7[idx])
     sch = schedule(scene)
-    return qpos0, ctrl, [sch.ends[p] for p in PHASES], float(plan.reachable.mean())
+    return qpos0, ctrl, list(sch.record), float(plan.reachable.mean())
 
 
 SWEEP_CANDIDATES = 1000  # antipodal candidates per object for --sweep, best first
@@ -283,7 +283,7 @@ def compile_ahead(objects, rows: int, impl: str) -> None:
         base.physics, mjx_batch_hulls=batch)) for batch in (False, True)}  # fmt: skip
 
     def lower(scene):
-        record = tuple(schedule(scene).ends.values())
+        record = schedule(scene).record
         run = engines._mjx_runner(scene, impl, record, "early")
         t = time.perf_counter()
         return run.lower(rows, record[-1]), time.perf_counter() - t

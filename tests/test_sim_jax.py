@@ -36,7 +36,7 @@ def test_jax_and_c_give_the_same_outcome(menagerie_root):
     # MJX's rollout compiled ahead (as a sweep does); the execution then uses that executable
     assert trials.precompile_executions([(scene, 1)], "c") == 0.0
     assert trials.precompile_executions([(scene, 1)], "jax") > 0.0
-    run = engines._mjx_runner(scene, "jax", tuple(schedule(scene).ends.values()), "early")
+    run = engines._mjx_runner(scene, "jax", schedule(scene).record, "early")
     assert list(run.compiled) == [(1, schedule(scene).total)]
     j = trials.execute_grasps(scene, obj, G[None, None], impl="jax").outcomes
     assert run.jitted._cache_size() == 0  # nothing traced or compiled at the call
@@ -134,7 +134,7 @@ def test_batched_hulls_give_mjx_own_contacts(menagerie_root):
     plan = plan_grasps(scene, G[None])
     ctrl = grasp_controls(scene, plan)
     q0 = trials.scene_qpos(scene, plan.q_pre, obj)
-    ends = list(schedule(scene).ends.values())
+    ends = list(schedule(scene).record)
     out = engines.rollout(scene, q0, np.zeros((1, scene.model.nv)), ctrl, ends)
     qpos = jnp.asarray(out.qpos[0], jnp.float32)  # after each phase: pads on the pieces
 

@@ -201,9 +201,9 @@ def precompile(jobs, impl: str = "jax", linesearch: str = "early",
     check_impl(impl)
     if linesearch not in LINESEARCHES:
         raise ValueError(f"linesearch must be one of {LINESEARCHES}, got {linesearch!r}")
-    t = time.perf_counter()
     if impl == "c":
         return 0.0
+    t = time.perf_counter()
     todo = []
     for scene, n, record in jobs:
         record = tuple(int(r) for r in record)

@@ -31,6 +31,11 @@ class Schedule:
         return sum(self.steps.values())
 
     @property
+    def record(self) -> tuple[int, ...]:
+        """The phases' end steps in PHASES order: the `record` of a grasp's rollout."""
+        return tuple(self.ends.values())
+
+    @property
     def ends(self) -> dict[str, int]:
         out, t = {}, 0
         for name in PHASES:

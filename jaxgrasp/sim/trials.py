@@ -162,7 +162,7 @@ def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
     bad_start = np.repeat(bad_start, G)
     run = valid.ravel() & plan.reachable & ~(start.robot_table | start.robot_object) & ~bad_start
     sch = schedule(scene)
-    record = [sch.ends[p] for p in PHASES]
+    record = sch.record
     rows = np.flatnonzero(run) if impl == "c" else np.arange(B * G)
     run_plan = plan if impl == "c" else _stay(plan, run, initial_pose(scene))
     ctrl = grasp_controls(scene, run_plan)[rows]
@@ -189,14 +189,8 @@ def precompile_executions(jobs, impl: str = "jax") -> float:
     (scene, B * G) pairs, the grasp count of each later call (impl "jax"/"warp" simulate
     every row, padded or not, so the shapes are known before planning). Returns the wall
     seconds (0 for impl "c")."""
-    check_impl(impl)
-    if impl == "c":
-        return 0.0
-    out = []
-    for scene, rows in jobs:
-        sch = schedule(scene)
-        out.append((scene, int(rows), [sch.ends[p] for p in PHASES]))
-    return engines.precompile(out, impl)
+    return engines.precompile([(scene, rows, schedule(scene).record) for scene, rows in jobs],
+                              impl)  # fmt: skip
 
 
 @dataclass(frozen=True)
