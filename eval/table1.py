@@ -28,7 +28,8 @@ resamples trials within each object (2000 draws). Outputs in --out: perception_<
 outcomes_<obj>.json (a rerun with the same arguments reuses them: resumable; each object
 runs in a child process unless --same-process; while an object's perception runs, its
 finished trials are kept in perception_<obj>.part.npz, so an interrupted object resumes at
-the trial it stopped in), table1.md (the
+the trial it stopped in; a child perceives at most --trials-per-process trials, then a fresh
+one continues from that file, since compiled shapes pile up in one process), table1.md (the
 paper's layout, beside its real-robot numbers), table1.csv, sweep.csv, table1.png, run.json
 (arguments, seeds, versions, times).
 """
@@ -138,8 +139,17 @@ def perceive_trial(cloud, T_cam, model, scorers, seed: int, weights: dict) -> di
     return out
 
 
+class PerceptionPaused(Exception):
+    """perceive_object stopped after `stop_after` new trials, all of them saved to `part`."""
+
+
+# A child's exit status when it stopped its object's perception to be started afresh.
+EXIT_RESUME = 75
+
+
 def perceive_object(
-    name, trials, seed, scorers, model, weights, impl, part: Path | None = None, tag: str = ""
+    name, trials, seed, scorers, model, weights, impl, part: Path | None = None, tag: str = "",
+    stop_after: int | None = None,
 ):
     """Scenes (placed, settled), views and candidates of one object's trials.
 
@@ -148,6 +158,11 @@ def perceive_object(
     from the first unfinished trial: a run cut short (a time limit, a machine taken back)
     loses at most one trial's perception. Each trial draws only from its own generator
     (`trials.trial_rng(seed, i)`), so the resumed result is the uninterrupted one.
+    With `part` and `stop_after`, at most that many trials are perceived in this call;
+    if some are left, PerceptionPaused is raised once they are saved, so that a fresh
+    process can continue: the compiled variants of the grasp stage (cloud, candidate and
+    volume sizes) pile up in one process, and after a few dozen views XLA runs out of
+    memory compiling the next one.
     """
     import jax
 
@@ -165,7 +180,11 @@ def perceive_object(
     else:
         obj7, settle_bad, per_trial, n_points = saved
     poses = object_pose(obj7)
-    for i in range(len(per_trial), trials):
+    first = len(per_trial)
+    for i in range(first, trials):
+        if part is not None and stop_after is not None and i - first >= stop_after:
+            _save_part(part, tag, obj7, settle_bad, per_trial, n_points)
+            raise PerceptionPaused(f"{name}: {i} of {trials} trials perceived")
         cloud, T_cam = partial_view(scene, poses[i], rngs[i])
         n_points.append(len(cloud))
         per_trial.append(perceive_trial(cloud, T_cam, model, scorers,
@@ -311,8 +330,10 @@ def run_object(name, args, model, weights, out_dir: Path, ms: list[dict]) -> dic
             data = {k: z[k] for k in z.files if k != "tag"}
     if data is None:
         part = out_dir / f"perception_{name}.part.npz"
+        stop_after = args.trials_per_process if args.cache_only else None
         scene, data = perceive_object(name, args.trials, args.seed, args.scorers, model,
-                                      weights, args.impl, part=part, tag=tag)  # fmt: skip
+                                      weights, args.impl, part=part, tag=tag,
+                                      stop_after=stop_after or None)  # fmt: skip
         _atomic_npz(pfile, tag=np.array(tag), **data)
         part.unlink(missing_ok=True)
     else:
@@ -540,6 +561,22 @@ def bar_chart(path: Path, summary: dict) -> None:
     os.replace(tmp, path)
 
 
+def run_children(args, argv: list[str], run=subprocess.run) -> int:
+    """Each object not yet cached in args.out by a child process of its own (`run`: how a
+    child is started), started again while it stops to continue afresh (EXIT_RESUME);
+    0, or the first failing child's status."""
+    for name in args.objects:
+        while not _cached(args, name):
+            rc = run([sys.executable, __file__, *argv, "--objects", name, "--cache-only"])
+            rc = rc.returncode
+            if rc not in (0, EXIT_RESUME):
+                return rc
+            if rc == 0 and not _cached(args, name):
+                print(f"{name}: its child process wrote no outcomes", file=sys.stderr)
+                return 1
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--trials", type=int, default=10)
@@ -553,6 +590,9 @@ def main() -> int:
     p.add_argument("--same-process", action="store_true",
                    help="run every object in this process (default: each in a child process: "
                    "a long run's compiled shapes otherwise pile up in memory)")  # fmt: skip
+    p.add_argument("--trials-per-process", type=int, default=20, metavar="K",
+                   help="a child perceives at most K trials, then a fresh child continues "
+                   "from the saved ones (0: no limit)")  # fmt: skip
     p.add_argument("--cache-only", action="store_true", help=argparse.SUPPRESS)  # a child's run
     args = p.parse_args()
     from jaxgrasp.compile_cache import enable_compile_cache
@@ -562,13 +602,9 @@ def main() -> int:
     if len(args.objects) > 1 and not args.same_process:
         # One child per object still to do (its results are cached in --out), then the
         # summary from the cache here; the children write no summary of their own.
-        for name in args.objects:
-            if not _cached(args, name):
-                argv = _without_objects(sys.argv[1:])
-                child = subprocess.run([sys.executable, __file__, *argv, "--objects", name,
-                                        "--cache-only"])  # fmt: skip
-                if child.returncode:
-                    return child.returncode
+        rc = run_children(args, _without_objects(sys.argv[1:]))
+        if rc:
+            return rc
 
     from jaxgrasp.grasp.pipeline import load_scorer
     from jaxgrasp.sim.perception import load_completion
@@ -583,7 +619,11 @@ def main() -> int:
     done = {}
     for name in args.objects:
         t = time.perf_counter()
-        done[name] = run_object(name, args, model, weights, args.out, ms)
+        try:
+            done[name] = run_object(name, args, model, weights, args.out, ms)
+        except PerceptionPaused as e:
+            print(f"{e}; continuing in a fresh process", flush=True)
+            return EXIT_RESUME
         d = done[name]
         line = ", ".join(f"{m['name']} {100 * np.mean(d['methods'][m['name']]['success']):.0f}%"
                          for m in ms if m["main"])  # fmt: skip

@@ -81,6 +81,39 @@ def test_child_argv_drops_the_object_list():
     assert table1._without_objects(["--seed", "1"]) == ["--seed", "1"]
 
 
+def test_children_are_restarted_until_the_object_is_done(tmp_path):
+    """A child that stops to continue afresh is started again; one that fails stops the run;
+    one that exits 0 without outcomes is an error, not a loop."""
+    import argparse
+    import json
+    import subprocess
+
+    args = argparse.Namespace(out=tmp_path, trials=3, seed=0, scorers=["gpd"], impl="c",
+                              objects=["box", "mug"])  # fmt: skip
+    started, script = [], {}
+
+    def run(cmd):
+        name = cmd[cmd.index("--objects") + 1]
+        started.append(name)
+        rc = script[name].pop(0)
+        if rc == 0:
+            done = {"tag": table1._tag(args), "impl": args.impl}
+            (tmp_path / f"outcomes_{name}.json").write_text(json.dumps(done))
+        return subprocess.CompletedProcess(cmd, rc if rc != "empty" else 0)
+
+    script.update(box=[table1.EXIT_RESUME, table1.EXIT_RESUME, 0], mug=[0])
+    assert table1.run_children(args, ["--trials", "3"], run) == 0
+    assert started == ["box", "box", "box", "mug"]
+    started.clear()
+    assert table1.run_children(args, [], run) == 0 and started == []  # all cached
+    for f in tmp_path.glob("outcomes_*.json"):
+        f.unlink()
+    script.update(box=[table1.EXIT_RESUME, 2], mug=[0])
+    assert table1.run_children(args, [], run) == 2 and started == ["box", "box"]
+    script.update(box=["empty"])
+    assert table1.run_children(args, [], run) == 1
+
+
 def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     """An object's perception cut short after two trials continues at the third, and gives
     what an uninterrupted run gives (each trial draws from its own generator)."""
@@ -109,9 +142,24 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     calls.clear()
     _, whole = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c")
     assert calls[:2] == first_seeds and len(calls) == 4
+    whole_seeds = list(calls)
     assert resumed.keys() == whole.keys()
     for k in whole:
         np.testing.assert_array_equal(resumed[k], whole[k], err_msg=k)
+    # A run told to stop after a trial saves it and says so; one fresh call per trial ends
+    # where the uninterrupted run does.
+    part.unlink()
+    calls.clear()
+    for n in range(1, 4):
+        with pytest.raises(table1.PerceptionPaused, match=f"{n} of 4"):
+            table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t",
+                                   stop_after=1)  # fmt: skip
+        assert int(np.load(part)["done"]) == n
+    _, paused = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t",
+                                       stop_after=1)  # fmt: skip
+    assert calls == whole_seeds
+    for k in whole:
+        np.testing.assert_array_equal(paused[k], whole[k], err_msg=k)
     # Each trial records the device of its perception, kept through the resume.
     assert resumed["devices"].tolist() == [jax.devices()[0].device_kind]
     # Another run's tag (other trials, seed or scorers) does not reuse the file.
