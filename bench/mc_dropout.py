@@ -23,7 +23,7 @@ from functools import partial
 
 
 def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = False,
-         profile: bool = False) -> dict:
+         profile: bool = False, compare_fps: bool = False) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -89,6 +89,22 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
         jax.block_until_ready(dec(params, state, keys))  # compile both first
         parts["encode_ms"] = timed(lambda: enc(params, pts), repeats) * 1e3
         parts["decode_ms"] = timed(lambda: dec(params, state, keys), repeats) * 1e3
+    if compare_fps:  # the same call and FPS alone, traced with the XLA scan instead
+        from jaxgrasp.ops.fps import _fps, _fps_kernel, fps_kernel
+
+        with fps_kernel(False):
+            scan_v = jax.jit(vmapped.__wrapped__, static_argnames="graphdef")
+            jax.block_until_ready(scan_v(graphdef, params, pts, keys))
+        parts["vmapped_scan_fps_ms"] = timed(lambda: scan_v(graphdef, params, pts, keys),
+                                             repeats) * 1e3  # fmt: skip
+        mask = jnp.ones(pts.shape[0], bool)
+        n1 = cfg.group_sizes[0]
+        runs = {"scan": lambda: _fps(pts, mask, 0, n1)}
+        if jax.default_backend() == "gpu":
+            runs["kernel"] = lambda: _fps_kernel(pts, mask, 0, n1)
+        for name, fn in runs.items():
+            jax.block_until_ready(fn())
+            parts[f"fps_{name}_ms"] = timed(fn, repeats) * 1e3
     if profile:
         from devprof import device_profile  # bench/devprof.py, beside this script
 
@@ -121,11 +137,15 @@ def main() -> None:
                    help="also time the encoder and the vmapped decoder passes alone")  # fmt: skip
     p.add_argument("--profile", action="store_true",
                    help="print a device profile of each vmapped call after the table")  # fmt: skip
+    p.add_argument("--compare-fps", action="store_true",
+                   help="also time the vmapped call with FPS as the XLA scan instead of "
+                        "the GPU's Pallas kernel, and FPS to the first proxies alone both "
+                        "ways")  # fmt: skip
     p.add_argument("--one", nargs=2, metavar=("PRESET", "DTYPE"), help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.one:
         print(json.dumps(_one(a.one[0], a.one[1], a.passes, a.repeats, a.breakdown,
-                              a.profile)))  # fmt: skip
+                              a.profile, a.compare_fps)))  # fmt: skip
         return
     print(f"{a.passes} passes, median of {a.repeats} calls")
     print("| preset | dtype | device | params (M) | compile (s) | vmapped (ms) | sequential (ms) "
@@ -137,6 +157,7 @@ def main() -> None:
             cmd = [sys.executable, __file__, "--one", preset, dtype, "--passes", str(a.passes),
                    "--repeats", str(a.repeats)]  # fmt: skip
             cmd += ["--breakdown"] * a.breakdown + ["--profile"] * a.profile
+            cmd += ["--compare-fps"] * a.compare_fps
             out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
             if out.returncode:
                 print(out.stderr[-3000:], file=sys.stderr)
@@ -150,6 +171,12 @@ def main() -> None:
             if "encode_ms" in r:
                 print(f"|   breakdown: encoder {r['encode_ms']:.2f} ms, {a.passes} decoder passes "
                       f"{r['decode_ms']:.2f} ms |", flush=True)  # fmt: skip
+            if "vmapped_scan_fps_ms" in r:
+                fps = ", ".join(f"{k[4:-3]} {v:.2f} ms" for k, v in r.items()
+                                if k.startswith("fps_"))  # fmt: skip
+                print(f"|   FPS as the XLA scan: vmapped {r['vmapped_scan_fps_ms']:.2f} ms "
+                      f"(default: {r['vmapped_ms']:.2f} ms); FPS alone: {fps} |",
+                      flush=True)  # fmt: skip
             if "profile" in r:
                 profiles.append(f"\n#### profile: {preset} {dtype}, {a.passes} vmapped passes\n\n"
                                 + r["profile"])  # fmt: skip

@@ -216,6 +216,31 @@ def test_fps_vmap(clouds):
         np.testing.assert_array_equal(idx[i], np_fps(batch[i], 64, np.ones(SMALL, bool), 0))
 
 
+def test_fps_kernel_gives_the_scan_picks(clouds):
+    """The GPU's Pallas FPS (run here in Pallas' interpreter) picks what the scan picks:
+    masked starts, more samples than valid points, a cloud padded to a power of two, a
+    sample count that is not one, and under vmap (a batch of clouds, as in training)."""
+    from jaxgrasp.ops.fps import _fps, _fps_kernel
+
+    a, b = clouds
+    rng = np.random.default_rng(11)
+    mask = rng.uniform(size=LARGE) < 0.7
+    mask[3] = False
+    few = np.zeros(SMALL, bool)
+    few[rng.choice(SMALL, 40, replace=False)] = True
+    odd = a[:300]
+    for pts, m, start, n in ((b, mask, 3, 512), (a, few, 0, 64), (odd, np.ones(300, bool), 7, 96)):
+        want = np.asarray(_fps(jnp.asarray(pts), jnp.asarray(m), start, n))
+        got = np.asarray(_fps_kernel(jnp.asarray(pts), jnp.asarray(m), start, n, interpret=True))
+        np.testing.assert_array_equal(got, want)
+    batch = jnp.asarray(np.stack([a, a[::-1]]))
+    ones = jnp.ones(SMALL, bool)
+    got = jax.vmap(lambda p: _fps_kernel(p, ones, 0, 32, interpret=True))(batch)
+    for i in range(2):
+        want = np_fps(np.asarray(batch[i]), 32, np.ones(SMALL, bool), 0)
+        np.testing.assert_array_equal(got[i], want)
+
+
 # --- normals ---------------------------------------------------------------------------------
 
 

@@ -1,11 +1,14 @@
 """Farthest point sampling: greedy picks that each maximise the distance to those before.
 
 A running minimum distance (N,) to the picked set is kept; each step is O(N), the whole
-sample O(n N) time and O(N) memory, as one `lax.scan`.
+sample O(n N) time and O(N) memory, as one `lax.scan`. On a GPU, clouds of at most
+KERNEL_MAX_POINTS points run as one Pallas kernel instead (`_fps_kernel`): the whole loop
+inside one program, the cloud and its distances in registers, the same picks.
 """
 
 from __future__ import annotations
 
+import contextlib
 from functools import partial
 
 import jax
@@ -16,6 +19,26 @@ from jaxgrasp.errors import InputError
 from jaxgrasp.ops.knn import check_points, is_concrete, resolve_mask
 
 GPU_UNROLL = 16  # FPS steps per loop iteration on accelerators (see _fps)
+# Largest cloud `_fps_kernel` takes on a GPU: 4 floats a point in the registers of one
+# program (4096 points: 128 a thread at 4 warps); larger clouds run `_fps`.
+KERNEL_MAX_POINTS = 4096
+_KERNEL = {"enabled": True}
+
+
+@contextlib.contextmanager
+def fps_kernel(enabled: bool):
+    """Within the block, FPS traced on a GPU uses the Pallas kernel (True) or the XLA scan
+    (False); for benchmarks that time both. Functions traced before keep their choice."""
+    before = _KERNEL["enabled"]
+    _KERNEL["enabled"] = bool(enabled)
+    try:
+        yield
+    finally:
+        _KERNEL["enabled"] = before
+
+
+def _use_kernel(size: int) -> bool:
+    return _KERNEL["enabled"] and jax.default_backend() == "gpu" and size <= KERNEL_MAX_POINTS
 
 
 @partial(jax.jit, static_argnames=("n", "unroll"))
@@ -71,7 +94,10 @@ def farthest_point_sample(
     if is_concrete(start) and not 0 <= int(start) < size:
         raise InputError(f"farthest_point_sample: start {int(start)} outside [0, {size})")
     mask = resolve_mask(mask, size, "mask")
-    return _fps(jnp.asarray(points, dtype=jnp.float32), mask, start, n)
+    points = jnp.asarray(points, dtype=jnp.float32)
+    if _use_kernel(size):
+        return _fps_kernel(points, mask, start, n)
+    return _fps(points, mask, start, n)
 
 
 def fps_points(
@@ -82,3 +108,51 @@ def fps_points(
     """The (n, 3) points picked by `farthest_point_sample(points, n, mask)`."""
     idx = farthest_point_sample(points, n, mask)
     return jnp.asarray(points, dtype=jnp.float32)[idx]
+
+
+def _pow2(n: int) -> int:
+    return max(16, 1 << (max(n, 1) - 1).bit_length())
+
+
+def _fps_program(x_ref, y_ref, z_ref, dmin_ref, start_ref, out_ref, *, n: int):
+    """The whole FPS loop in one Pallas program: coordinates and distances as (S,) vectors,
+    the picks as an (n_pad,) vector written once at the end."""
+    x, y, z, dmin = x_ref[...], y_ref[...], z_ref[...], dmin_ref[...]
+    size, slots = x.shape[0], out_ref.shape[0]
+    iota = jax.lax.broadcasted_iota(jnp.int32, (size,), 0)
+    slot = jax.lax.broadcasted_iota(jnp.int32, (slots,), 0)
+    start = start_ref[0]
+
+    def step(i, carry):
+        dmin, last, picks = carry
+        at = iota == last  # the last pick's coordinates, by a masked sum (no dynamic index)
+        dx = x - jnp.sum(jnp.where(at, x, 0.0))
+        dy = y - jnp.sum(jnp.where(at, y, 0.0))
+        dz = z - jnp.sum(jnp.where(at, z, 0.0))
+        dmin = jnp.minimum(dmin, dx * dx + dy * dy + dz * dz)
+        # argmax as max, then the lowest index holding it: jnp.argmax's tie rule
+        nxt = jnp.min(jnp.where(dmin == jnp.max(dmin), iota, size))
+        return dmin, nxt, jnp.where(slot == i, nxt, picks)
+
+    init = (dmin, start, jnp.where(slot == 0, start, 0))
+    out_ref[...] = jax.lax.fori_loop(1, n, step, init)[2]
+
+
+@partial(jax.jit, static_argnames=("n", "interpret"))
+def _fps_kernel(points, mask, start, n: int, interpret: bool = False):
+    """`_fps` as one Pallas kernel (the same picks). The cloud is padded to a power of two
+    with masked points, which are never picked: their distance stays -inf."""
+    from jax.experimental import pallas as pl
+
+    size, count = _pow2(points.shape[0]), points.shape[0]
+    pad = jnp.zeros((size, 3), jnp.float32).at[:count].set(points)
+    mask = jnp.zeros((size,), bool).at[:count].set(mask)
+    start = jnp.asarray(start, dtype=jnp.int32)
+    start = jnp.where(mask[start], start, jnp.argmax(mask).astype(jnp.int32))
+    dmin = jnp.where(mask, jnp.inf, -jnp.inf)
+    picks = pl.pallas_call(
+        partial(_fps_program, n=n),
+        out_shape=jax.ShapeDtypeStruct((_pow2(n),), jnp.int32),
+        interpret=interpret,
+    )(pad[:, 0], pad[:, 1], pad[:, 2], dmin, start[None])
+    return picks[:n]
