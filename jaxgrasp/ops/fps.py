@@ -9,6 +9,7 @@ inside one program, the cloud and its distances in registers, the same picks.
 from __future__ import annotations
 
 import contextlib
+import os
 from functools import partial
 
 import jax
@@ -22,7 +23,8 @@ GPU_UNROLL = 16  # FPS steps per loop iteration on accelerators (see _fps)
 # Largest cloud `_fps_kernel` takes on a GPU: 4 floats a point in the registers of one
 # program (4096 points: 128 a thread at 4 warps); larger clouds run `_fps`.
 KERNEL_MAX_POINTS = 4096
-_KERNEL = {"enabled": True}
+# JAXGRASP_FPS_KERNEL=0 in the environment turns the kernel off (the XLA scan everywhere).
+_KERNEL = {"enabled": os.environ.get("JAXGRASP_FPS_KERNEL", "1") != "0"}
 
 
 @contextlib.contextmanager
