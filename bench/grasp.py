@@ -18,7 +18,7 @@ Rows:
                 --grasps count against the whole cloud.
   --profile     after the table, a device profile (bench/devprof.py: kernels by name, time
                 per call) of each scorer's scoring call, and the GPD image parts timed apart
-                (volume counts, point channels in both per-pixel orders, LeNet; the cloud
+                (volume counts, point channels in each per-pixel order, LeNet; the cloud
                 has no camera, so no shadow channels).
   --image-batch N...  the gpd whole stage again with N grasp images per lax.map step (0: a
                 whole chunk in one vmap; CandidateConfig.image_batch) instead of the
@@ -187,7 +187,7 @@ def gpd_parts_rows(points, normals, cands, model, timer, seed):
     n_pts = np.asarray(n_pts)
     real = gi._geometry_dtype(points, hands[0])
     batch = min(gi.HAND_CHUNK, g)
-    for order in ("pixels", "points"):
+    for order in gi.ORDERS:
         def point_ch(h, n, order=order):
             return gi._point_images(points, normals, mask, *h, gi.ImageGeometry(), batch, n, order,
                                     real)  # fmt: skip

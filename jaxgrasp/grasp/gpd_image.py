@@ -165,6 +165,72 @@ def _per_pixel_scan(step, vals, seg, init):
     return jax.lax.while_loop(lambda c: c[0] < counts.max(), body, (jnp.int32(0), init))[1]
 
 
+def _first_true(m, size: int, fill: int):
+    """Positions of the first `size` True entries of m, then `fill`."""
+    return jnp.nonzero(m, size=size, fill_value=fill)[0]
+
+
+# Pixel steps k in [CASCADE[i], CASCADE[i + 1]) run on the pixels holding more than
+# CASCADE[i] points only: at most n / (CASCADE[i] + 1) of them for n points (see
+# `_cascade_scan`); the last stage runs to the fullest pixel.
+CASCADE = (0, 1, 2, 4, 8, 16)
+
+
+def _cascade_scan(step, vals, seg, init):
+    """`_per_pixel_scan`'s result (the same steps in the same order, so the same bits), with
+    every loop step on the pixels that still have points only.
+
+    A pixel with more than k points uses k + 1 of the n points, so at most n // (k + 1)
+    pixels take part in step k. The steps run in stages (CASCADE): before stage i, the
+    pixels with more than CASCADE[i] points are gathered into a set of that size, their
+    states carried along; the stage's loop steps update the set only, and each pixel's
+    state goes back to its image slot when its stage ends. Most pixels hold one or two
+    points, so the loop's work falls from (pixels x steps of the fullest pixel) to about
+    n per stage.
+    """
+    _, starts, counts = seg
+    n, npix = vals.shape[1], counts.shape[1]
+    take = jax.vmap(lambda v, i: v[i])
+    put = jax.vmap(lambda o, i, x: o.at[i].set(x, mode="drop"))
+    fill = jnp.int32(npix)  # a set's empty slots: a pixel id past the image
+    ids = jax.vmap(partial(_first_true, size=min(n, npix), fill=npix))(counts > 0)
+    ids = ids.astype(jnp.int32)
+
+    def pad(a, v):  # one more slot per projection, holding v
+        return jnp.concatenate([a, jnp.full(a.shape[:1] + (1,) + a.shape[2:], v, a.dtype)], 1)
+
+    starts_x, counts_x = pad(starts, 0), pad(counts, 0)  # the fill id reads start 0, count 0
+    init_x = pad(init, 0)
+    out = init_x
+    state = take(init_x, ids)
+    bounds = CASCADE + (None,)
+    for i, lo in enumerate(CASCADE):
+        hi = bounds[i + 1]
+        if i:  # keep the pixels with more than `lo` points, at most n // (lo + 1) of them
+            size = max(min(n // (lo + 1), ids.shape[1]), 1)
+            more = take(counts_x, ids) > lo
+            last = ids.shape[1]  # the padded slot: fill id, state 0
+            keep = jax.vmap(partial(_first_true, size=size, fill=last))(more)
+            ids = take(pad(ids, fill), keep)
+            state = take(pad(state, 0), keep)
+        s_c, c_c = take(starts_x, ids), take(counts_x, ids)
+        top = jnp.max(c_c) if hi is None else jnp.minimum(jnp.max(c_c), hi)
+
+        def body(carry, s_c=s_c, c_c=c_c):
+            k, st = carry
+            value = take(vals, jnp.minimum(s_c + k, n - 1))
+            new = step(st, value, k)
+            active = (k < c_c).reshape(c_c.shape + (1,) * (new.ndim - c_c.ndim))
+            return k + 1, jnp.where(active, new, st)
+
+        loop = (jnp.int32(lo), state)
+        state = jax.lax.while_loop(lambda c, top=top: c[0] < top, body, loop)[1]
+        out = put(out, ids, state)
+        if hi is None or hi >= n:
+            break
+    return out[:, :npix]
+
+
 def _segment_scan(step, vals, seg, init):
     """`_per_pixel_scan`'s result by one sequential pass over the points in pixel order.
 
@@ -200,8 +266,10 @@ def _segment_scan(step, vals, seg, init):
 
 
 def _scan(order: str):
-    """The per-pixel evaluation of `order` ("points" or "pixels"; same bits either way)."""
-    return _segment_scan if order == "points" else _per_pixel_scan
+    """The per-pixel evaluation of `order` (see ORDERS; the same bits whichever)."""
+    return {"points": _segment_scan, "pixels": _cascade_scan, "pixels-dense": _per_pixel_scan}[
+        order
+    ]
 
 
 def _accumulate(abs_n, dep_p, seg_p, real, order: str):
@@ -302,9 +370,10 @@ def grasp_image(
     Returns uint8 (size, size, 15), channel 5 * projection + [nx, ny, nz, depth, shadow];
     all zeros when nothing lies in the volume. Pure; vmap it over grasps.
     order: how GPD's per-pixel running updates are evaluated, with the same result bit for
-    bit: "pixels" (every pixel in parallel, one step per point of the fullest pixel: for
-    GPUs), "points" (one sequential pass over the points in pixel order: for CPUs); None
-    picks by the default backend.
+    bit: "pixels" (pixels in parallel, one step per point of the fullest pixel, each step
+    on the pixels that still have points: for GPUs), "pixels-dense" (the same on every
+    pixel at every step), "points" (one sequential pass over the points in pixel order:
+    for CPUs); None picks by the default backend.
     shadow_mean: "sum" (default) or "running" (GPD's loop; bit for bit under x64): how the
     shadow channel's per-pixel mean depth is computed (see `_shadow_means`).
     """
@@ -356,7 +425,10 @@ def _interleave(point_ch, shadow_ch):
     return jnp.concatenate(parts, axis=-1)
 
 
-ORDERS = ("pixels", "points")
+# "pixels": pixels in parallel, each loop step on the pixels that still have points
+# (`_cascade_scan`: for GPUs); "pixels-dense": every pixel at every step (`_per_pixel_scan`,
+# kept for comparison); "points": one pass over the points in pixel order (for CPUs).
+ORDERS = ("pixels", "pixels-dense", "points")
 
 
 def _order(order: str | None) -> str:
