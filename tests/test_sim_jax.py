@@ -5,6 +5,9 @@ the centred top grasp of the box with every phase shortened (~0.5 s of simulatio
 steps): the same scene, IK, controls and success rule as a full trial.
 """
 
+import contextlib
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -158,3 +161,76 @@ def test_batched_hulls_give_mjx_own_contacts(menagerie_root):
     geom = np.asarray(own[3])
     pads = np.isin(geom, scene.pad_geoms).any(axis=-1) & (np.asarray(own[0]) < 0)
     assert pads.any()  # the comparison covers pad contacts on the pieces
+
+
+@pytest.mark.slow
+def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
+    """One compiled MJX program for several objects (`engines.rollout_many`: hulls padded to
+    one count, the object's data per world) treats each world as the object's own scene: on
+    states of a pinch and lift of each object, the same contacts and accelerations as that
+    scene's own MJX model, and a rollout close to its own."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from jaxgrasp.sim import hull_batch
+    from jaxgrasp.sim.arm import plan_grasps
+    from jaxgrasp.sim.objects import pad_hulls, sim_object
+    from jaxgrasp.sim.phases import grasp_controls
+    from jaxgrasp.sim.scene import build_scene
+
+    block = _three_piece_block()
+    box = pad_hulls(sim_object("box"), len(block.hulls))
+    assert len(box.hulls) == 3 and box.mass == sim_object("box").mass
+    scenes = [build_scene(block, SHORT), build_scene(box, SHORT)]
+    starts, ctrls = [], []
+    for scene in scenes:
+        half = -np.concatenate(scene.obj.hulls)[:, 2].min()
+        T = np.eye(4)
+        T[2, 3] = half + trials.SETTLE_DROP
+        obj, _ = trials.settle(scene, T[None], impl="c")
+        G = np.eye(4)
+        G[:3, :3], G[:3, 3] = TOP_DOWN, obj[0, :3] + [0.0, 0.0, half - 0.025]
+        plan = plan_grasps(scene, G[None])
+        assert plan.reachable.all()
+        ctrl = grasp_controls(scene, plan)
+        q0 = trials.scene_qpos(scene, plan.q_pre, obj)
+        start = ctrl.shape[1] - 40  # into the lift: pads, object and table in contact
+        mid = engines.rollout(scene, q0, np.zeros((1, scene.model.nv)), ctrl[:, :start],
+                              [start])  # fmt: skip
+        starts.append((mid.qpos[:, 0], mid.qvel[:, 0]))
+        ctrls.append(ctrl[:, start : start + 12])
+
+    def forward(mx, data, q, v):  # MJX's forward pass, the hulls' data from `data` if given
+        d = mjx.make_data(mx).replace(qpos=q, qvel=v)
+        with hull_batch.hull_data(run.mesh_ids, data) if data else contextlib.nullcontext():
+            d = mjx.forward(mx, d)
+        c = d._impl.contact
+        return c.dist, c.pos, c.frame, c.geom, d.qacc
+
+    run = engines._many_runner(tuple(scenes), (6, 12))
+    assert "body_mass" in run.tables and "geom_rbound" in run.tables
+    for i, scene in enumerate(scenes):
+        q, v = (jnp.asarray(x[0], jnp.float32) for x in starts[i])
+        with hull_batch.batched_hulls():
+            own = jax.jit(partial(forward, engines._mjx_model(scene, "jax"), None))(q, v)
+            many = jax.jit(lambda q, v, k: forward(*run.world(k), q, v))(q, v, i)
+        np.testing.assert_array_equal(many[3], own[3])  # the same pairs in the same slots
+        for a, b in zip(many[:3], own[:3], strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+        np.testing.assert_allclose(many[4], own[4], rtol=1e-4, atol=1e-2)
+        assert (np.asarray(own[0]) < 0).any()  # in contact
+
+    qp = np.concatenate([s[0] for s in starts])
+    qv = np.concatenate([s[1] for s in starts])
+    many = engines.rollout_many(scenes, qp, qv, np.concatenate(ctrls), [0, 1], [6, 12])
+    assert not many.invalid.any() and np.isfinite(many.qpos).all()
+    own = engines.rollout(scenes[1], starts[1][0], starts[1][1], ctrls[1], [6, 12], "jax")
+    assert np.abs(own.qvel).max() > 1e-3  # the world moves
+    # The same first step, but not the same program: float32 rounding differs, and these
+    # states are stiff (the wrist's and hand's bounding capsules 2-3.6 cm into the box's top),
+    # so 12 steps differ by up to 5e-4 in qpos (the box's finger joints and pose, rad and m).
+    np.testing.assert_allclose(many.qpos[1], own.qpos[0], atol=2e-3)
+    with pytest.raises(ValueError, match="one structure"):
+        engines.rollout_many([scenes[0], build_scene(sim_object("box"), SHORT)], qp, qv,
+                             np.concatenate(ctrls), [0, 1], [6, 12])  # fmt: skip

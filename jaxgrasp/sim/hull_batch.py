@@ -18,6 +18,11 @@ candidates), so the contacts are MJX's (tests/test_sim_jax.py compares them).
 
 Mesh-mesh groups, hfields and a model that is not a constant of the trace are left to
 MJX. If MJX's private collision layout moves, MJX's own collision is used.
+
+`hull_data(mesh_ids, stacked)` goes one step further for scenes of one structure holding
+different objects (`engines.rollout_many`): inside it, the hulls' convex data come from
+`stacked` (arrays of the traced world's object) instead of the model's constants, so one
+compiled step serves every object.
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ import numpy as np
 
 _BOX_VERTS = 8  # mjx.mesh.box: MJX swaps a box-mesh pair when the mesh has more vertices
 _FIELDS = ("vert", "face", "face_normal", "edge", "edge_face_normal")  # mjx ConvexMesh
+# The hulls' convex data while `hull_data` is active: (mesh ids, {field: (H, ...) arrays}).
+_OVERRIDE: dict = {"hulls": None}
 
 
 @dataclass(frozen=True)
@@ -77,6 +84,39 @@ def _stack(convex, ids) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in out.items()}
 
 
+def _stacked(m, ids) -> dict:
+    """The convex data of meshes `ids`, stacked: from `hull_data` when it holds them all
+    (each hull then takes its own row), else the model's, padded by `_stack`."""
+    over = _OVERRIDE["hulls"]
+    if over is None:
+        return _stack(m._impl.mesh_convex, ids)
+    mesh_ids, data = over
+    row = {mid: i for i, mid in enumerate(mesh_ids)}
+    if not all(mid in row for mid in ids):
+        raise ValueError(f"hull_data: meshes {sorted(set(ids) - set(row))} have no data")
+    rows = np.array([row[mid] for mid in ids])
+    return {k: v[rows] for k, v in data.items()}
+
+
+def stack_convex(convex) -> dict[str, np.ndarray]:
+    """MJX ConvexMesh objects (a sequence) padded to common sizes and stacked: the `stacked`
+    data `hull_data` takes (see `_stack`)."""
+    return _stack(list(convex), range(len(convex)))
+
+
+@contextlib.contextmanager
+def hull_data(mesh_ids, stacked):
+    """Inside the block, the collision of `batched_hulls` takes the convex data of meshes
+    `mesh_ids` from `stacked` ({field: (len(mesh_ids), ...)}, as `stack_convex` gives; traced
+    arrays allowed) instead of the model. Only the tracing inside the block is affected."""
+    before = _OVERRIDE["hulls"]
+    _OVERRIDE["hulls"] = (tuple(int(i) for i in mesh_ids), dict(stacked))
+    try:
+        yield
+    finally:
+        _OVERRIDE["hulls"] = before
+
+
 def _plan(m, keys, cd):
     """{key: (tag, bucket, mesh id)} of the groups to batch, those of a tag (function,
     mesh side, other geom's data id, condim, swap) together: only tags of several groups."""
@@ -97,7 +137,8 @@ def _plan(m, keys, cd):
             continue
         mid = int(key.data_ids[side])
         # a box against a mesh of fewer vertices runs swapped in MJX: a bucket of its own
-        small = types[1 - side] == int(GeomType.BOX) and (
+        # (with `hull_data`, every hull has the stacked size: one bucket, as its shapes say)
+        small = _OVERRIDE["hulls"] is None and types[1 - side] == int(GeomType.BOX) and (
             np.asarray(convex[mid].vert).shape[0] < _BOX_VERTS
         )
         tag = (types, side, int(key.data_ids[1 - side]), int(key.condim), small)
@@ -154,7 +195,7 @@ def _run_buckets(m, d, plan, groups) -> dict:
         hull = np.concatenate([np.full(n, slot[mid]) for n, (_, mid) in
                                zip(sizes, items, strict=True)])  # fmt: skip
         geom = jnp.concatenate([groups[key].geom for key, _ in items])
-        out = _collide(m, d, bucket, geom, hull, _stack(m._impl.mesh_convex, ids))
+        out = _collide(m, d, bucket, geom, hull, _stacked(m, ids))
         start = 0
         for (key, _), n in zip(items, sizes, strict=True):
             a, b = start * bucket.ncon, (start + n) * bucket.ncon

@@ -24,6 +24,7 @@ Frames: the object's own (mesh) frame, meters, which is also the frame of its fr
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from dataclasses import dataclass
@@ -322,3 +323,45 @@ def sim_object(name: str, physics: PhysicsConfig = DEFAULT_PHYSICS, ycb_root=Non
     mesh = load_object(name, ycb_root)
     hulls = ycb_hulls(name, ycb_root) if spec.source == "ycb" else procedural_hulls(mesh)
     return sim_object_from_hulls(name, mesh, hulls, physics, spec.source)
+
+
+# A padding hull (`pad_hulls`): a regular tetrahedron of this circumradius (m) at most, a
+# quarter of the depth of the point it sits on inside the object.
+PAD_HULL_RADIUS = 1e-3
+
+
+def _deepest_point(hulls) -> tuple[np.ndarray, float]:
+    """Of the hulls' vertex centroids, the one deepest inside its own hull, and its depth
+    (distance to the nearest face of that hull, m)."""
+    best, depth = None, -np.inf
+    for h in hulls:
+        hull = _hull(np.asarray(h, np.float64))
+        c = np.asarray(h, np.float64).mean(axis=0)
+        # outward normals n_i through points p_i of the faces: depth = min n_i . (p_i - c)
+        d = float(np.min(np.einsum("ij,ij->i", hull.face_normals, hull.triangles[:, 0] - c)))
+        if d > depth:
+            best, depth = c, d
+    return best, depth
+
+
+def pad_hulls(obj: SimObject, count: int) -> SimObject:
+    """`obj` with `count` hulls: the extra ones are tiny tetrahedra deep inside it.
+
+    Several objects padded to one hull count have scenes of one structure (the same geoms,
+    meshes and collision pairs), so MJX can step them in one compiled program with their
+    hulls and mass properties as per-world data (`engines.rollout_many`). A padding hull sits
+    at the point deepest inside the object's hulls (the vertex centroid of one hull, at
+    least 4x its circumradius from that hull's faces), so nothing touches it unless it
+    penetrates the object that deep; its mass is nothing (the body's inertia is the object's,
+    explicit). The C engine's trials of a padded scene match the object's own.
+    """
+    if count < len(obj.hulls):
+        raise InputError(f"{obj.name}: cannot pad {len(obj.hulls)} hulls to {count}")
+    if count == len(obj.hulls):
+        return obj
+    centre, depth = _deepest_point(obj.hulls)
+    r = min(PAD_HULL_RADIUS, depth / 4.0)
+    tetra = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], np.float64)
+    pad = centre + tetra * (r / np.sqrt(3.0))
+    extra = tuple(pad.copy() for _ in range(count - len(obj.hulls)))
+    return dataclasses.replace(obj, hulls=tuple(obj.hulls) + extra)

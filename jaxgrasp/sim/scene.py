@@ -367,3 +367,12 @@ def scene_for(name: str, cfg: SimConfig = DEFAULT_CONFIG) -> Scene:
 
     obj = sim_object(name, cfg.physics)
     return build_scene(obj, cfg)
+
+
+@functools.lru_cache(maxsize=16)
+def padded_scene_for(name: str, hulls: int, cfg: SimConfig = DEFAULT_CONFIG) -> Scene:
+    """`scene_for(name)` with the object padded to `hulls` hulls (`objects.pad_hulls`): scenes
+    of one hull count share one structure, so `engines.rollout_many` steps them together."""
+    from jaxgrasp.sim.objects import pad_hulls, sim_object
+
+    return build_scene(pad_hulls(sim_object(name, cfg.physics), hulls), cfg)

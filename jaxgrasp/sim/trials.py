@@ -138,17 +138,27 @@ class Execution:
     seconds: dict[str, float]
 
 
-def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
-                   settle_invalid=None) -> Execution:  # fmt: skip
-    """Execute grasps (B, G, 4, 4) (world frame) on objects at free-joint qpos (B, 7).
+@dataclass(frozen=True)
+class _Prepared:
+    """One object's grasps planned, their first states and controls (`_prepare`)."""
 
-    valid (B, G) bool marks real grasps (padding is "no_grasp"); settle_invalid (B,) marks
-    trials whose settling blew up (all their grasps are "invalid", none is run). Rows that
-    are unreachable or collide at the pre-grasp are not simulated; for impl "jax"/"warp" they
-    are padded with a still arm so the jitted shapes stay fixed. The outcome does not depend
-    on the impl (up to MJX's float32 arithmetic).
-    """
-    check_impl(impl)
+    scene: Scene
+    grasps: np.ndarray  # (B * G, 4, 4)
+    shape: tuple[int, int]
+    valid: np.ndarray  # (B * G,)
+    plan: GraspPlan
+    qpos0: np.ndarray  # (B * G, nq) at the pre-grasp
+    start: object  # measure_states of qpos0
+    run: np.ndarray  # (B * G,) rows simulated for real
+    bad_start: np.ndarray
+    rows: np.ndarray  # rows handed to the engine
+    start_q: np.ndarray  # (len(rows), nq)
+    ctrl: np.ndarray  # (len(rows), T, nu)
+    record: tuple[int, ...]
+    seconds_ik: float
+
+
+def _prepare(scene: Scene, obj_qpos, grasps, valid, impl: str, settle_invalid) -> _Prepared:
     grasps = np.asarray(grasps, np.float64)
     B, G = grasps.shape[:2]
     valid = np.ones((B, G), bool) if valid is None else np.asarray(valid, bool)
@@ -161,27 +171,81 @@ def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
     bad_start = np.zeros(B, bool) if settle_invalid is None else np.asarray(settle_invalid, bool)
     bad_start = np.repeat(bad_start, G)
     run = valid.ravel() & plan.reachable & ~(start.robot_table | start.robot_object) & ~bad_start
-    sch = schedule(scene)
-    record = sch.record
     rows = np.flatnonzero(run) if impl == "c" else np.arange(B * G)
     run_plan = plan if impl == "c" else _stay(plan, run, initial_pose(scene))
     ctrl = grasp_controls(scene, run_plan)[rows]
-    qpos_ends = np.repeat(qpos0[:, None], len(PHASES), axis=1)
-    invalid = np.zeros(B * G, bool)
-    if len(rows):
-        start_q = scene_qpos(scene, run_plan.q_pre, obj7)[rows]  # padded rows start at rest too
-        out = engines.rollout(scene, start_q, np.zeros((len(rows), scene.model.nv)), ctrl,
-                              record, impl)  # fmt: skip
-        qpos_ends[rows], invalid[rows] = out.qpos, out.invalid
-    invalid = (invalid & run) | bad_start
+    start_q = scene_qpos(scene, run_plan.q_pre, obj7)[rows]  # padded rows start at rest too
+    return _Prepared(scene, grasps.reshape(-1, 4, 4), (B, G), valid.ravel(), plan, qpos0, start,
+                     run, bad_start, rows, start_q, ctrl, tuple(schedule(scene).record),
+                     t1 - t0)  # fmt: skip
+
+
+def _finish(p: _Prepared, out, seconds_rollout: float) -> Execution:
+    """The outcomes of a prepared object's grasps from its rollout (None: no row ran)."""
+    n = len(p.qpos0)
+    qpos_ends = np.repeat(p.qpos0[:, None], len(PHASES), axis=1)
+    invalid = np.zeros(n, bool)
+    if out is not None:
+        qpos_ends[p.rows], invalid[p.rows] = out.qpos, out.invalid
+    invalid = (invalid & p.run) | p.bad_start
     t2 = time.perf_counter()
-    ends = {p: measure_states(scene, np.where(run[:, None], qpos_ends[:, i], qpos0))
-            for i, p in enumerate(PHASES)}  # fmt: skip
-    target = grasps.reshape(-1, 4, 4)[:, :3, 3]
-    outcomes = classify(scene, start, ends, invalid, plan.reachable, valid.ravel(), target)
-    t3 = time.perf_counter()
-    seconds = {"ik": t1 - t0, "rollout": t2 - t1, "measure": t3 - t2}
-    return Execution(outcomes, plan, (B, G), seconds)
+    ends = {ph: measure_states(p.scene, np.where(p.run[:, None], qpos_ends[:, i], p.qpos0))
+            for i, ph in enumerate(PHASES)}  # fmt: skip
+    outcomes = classify(p.scene, p.start, ends, invalid, p.plan.reachable, p.valid,
+                        p.grasps[:, :3, 3])  # fmt: skip
+    seconds = {"ik": p.seconds_ik, "rollout": seconds_rollout,
+               "measure": time.perf_counter() - t2}  # fmt: skip
+    return Execution(outcomes, p.plan, p.shape, seconds)
+
+
+def execute_grasps(scene: Scene, obj_qpos, grasps, valid=None, impl: str = "c",
+                   settle_invalid=None) -> Execution:  # fmt: skip
+    """Execute grasps (B, G, 4, 4) (world frame) on objects at free-joint qpos (B, 7).
+
+    valid (B, G) bool marks real grasps (padding is "no_grasp"); settle_invalid (B,) marks
+    trials whose settling blew up (all their grasps are "invalid", none is run). Rows that
+    are unreachable or collide at the pre-grasp are not simulated; for impl "jax"/"warp" they
+    are padded with a still arm so the jitted shapes stay fixed. The outcome does not depend
+    on the impl (up to MJX's float32 arithmetic).
+    """
+    check_impl(impl)
+    p = _prepare(scene, obj_qpos, grasps, valid, impl, settle_invalid)
+    t = time.perf_counter()
+    out = None
+    if len(p.rows):
+        out = engines.rollout(scene, p.start_q, np.zeros((len(p.rows), scene.model.nv)),
+                              p.ctrl, p.record, impl)  # fmt: skip
+    return _finish(p, out, time.perf_counter() - t)
+
+
+def execute_many(jobs) -> list[Execution]:
+    """`execute_grasps` with impl "jax" for several objects at once: jobs are (scene,
+    obj_qpos, grasps, valid, settle_invalid) tuples whose scenes are of one structure
+    (objects padded to one hull count: `scene.padded_scene_for`). Every object's grasps are
+    planned apart, then all their rows go through one MJX program in one batch
+    (`engines.rollout_many`), which a sweep over objects compiles once. Each Execution's
+    "rollout" seconds are the shared rollout's."""
+    preps = [_prepare(scene, o, g, v, "jax", b) for scene, o, g, v, b in jobs]
+    if not preps:
+        return []
+    record = preps[0].record
+    if any(p.record != record for p in preps):
+        raise ValueError("execute_many: the scenes' phase schedules differ")
+    which = np.concatenate([np.full(len(p.rows), i) for i, p in enumerate(preps)])
+    nv = preps[0].scene.model.nv
+    t = time.perf_counter()
+    out = engines.rollout_many([p.scene for p in preps],
+                               np.concatenate([p.start_q for p in preps]),
+                               np.zeros((len(which), nv)),
+                               np.concatenate([p.ctrl for p in preps]), which, record)  # fmt: skip
+    seconds = time.perf_counter() - t
+    results, at = [], 0
+    for p in preps:
+        part = engines.Rollout(out.qpos[at : at + len(p.rows)], out.qvel[at : at + len(p.rows)],
+                               out.invalid[at : at + len(p.rows)])  # fmt: skip
+        at += len(p.rows)
+        results.append(_finish(p, part, seconds))
+    return results
 
 
 def precompile_executions(jobs, impl: str = "jax") -> float:
