@@ -170,6 +170,10 @@ def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str |
     return obj7, bad, grasps, feasible, seconds
 
 
+# --sweep --impl jax-one: MJX with every object in one program (`trials.execute_many`).
+ONE_PROGRAM = "jax-one"
+
+
 def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = None,
           precompile: bool = True) -> None:  # fmt: skip
     """Wall time of the Table I execution stage per object and impl, compile included.
@@ -180,12 +184,14 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
     object's setup comes first; then, with `precompile`, each MJX impl compiles all the
     objects' rollouts at once (`trials.precompile_executions`: traced in turn, compiled on
     parallel threads) and that wall time is part of the impl's sweep; without it, each
-    object compiles at its first rollout."""
+    object compiles at its first rollout. impl "jax-one" is MJX with every object's hulls
+    padded to the largest count and all 10 x `trials` x `per` grasps in one program and one
+    batch (`trials.execute_many`): one trace and compile, timed with the rollout."""
     import jax
     import mujoco
 
-    from jaxgrasp.sim.scene import scene_for
-    from jaxgrasp.sim.trials import execute_grasps, precompile_executions
+    from jaxgrasp.sim.scene import padded_scene_for, scene_for
+    from jaxgrasp.sim.trials import execute_grasps, execute_many, precompile_executions
 
     rows, t_setup, setups = [], 0.0, []
     t_all = {impl: 0.0 for impl in impls}
@@ -202,7 +208,7 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
     t_pre = {impl: 0.0 for impl in impls}
     if precompile:
         for impl in impls:
-            if impl != "c":
+            if impl not in ("c", ONE_PROGRAM):
                 t_pre[impl] = precompile_executions([(s[1], trials * per) for s in setups], impl)
                 t_all[impl] += t_pre[impl]
                 print(f"  {impl}: compiled the {len(setups)} objects' rollouts ahead in "
@@ -210,11 +216,26 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
                       flush=True)  # fmt: skip
     first_of = {}
     for impl in impls:  # impl by impl: a GPU sweep's wall time is not shared with the CPU's
+        shared = {}
+        if impl == ONE_PROGRAM:  # every object in one MJX program (one compile, one batch)
+            t = time.perf_counter()
+            hulls = max(len(s[1].obj.hulls) for s in setups)
+            jobs = [(padded_scene_for(s[0], max(hulls, 2)), s[2], s[4], None, s[3])
+                    for s in setups]  # fmt: skip
+            t_pad = time.perf_counter() - t
+            shared = dict(zip([s[0] for s in setups], execute_many(jobs), strict=True))
+            t_all[impl] += time.perf_counter() - t
+            print(f"  {impl}: all {len(setups)} objects padded to {hulls} hulls ({t_pad:.1f} s) "
+                  f"and executed in one program: {t_all[impl]:.1f} s, compile included",
+                  flush=True)  # fmt: skip
         for name, scene, obj7, bad, grasps, feasible, setup in setups:
             t = time.perf_counter()
-            ex = execute_grasps(scene, obj7, grasps, None, impl, settle_invalid=bad)
-            wall = time.perf_counter() - t
-            t_all[impl] += wall
+            if impl == ONE_PROGRAM:
+                ex, wall = shared[name], float("nan")
+            else:
+                ex = execute_grasps(scene, obj7, grasps, None, impl, settle_invalid=bad)
+                wall = time.perf_counter() - t
+                t_all[impl] += wall
             o = ex.outcomes
             roll = ex.seconds.get("rollout", float("nan"))
             rows.append((name, len(scene.obj.hulls), impl, trials * per, feasible, setup, wall,
@@ -230,7 +251,8 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
                 agree[impl][1] += first.size
                 same = f", same outcome as {impls[0]}: {hits}/{first.size}"
             print(
-                f"  {name} {impl}: execution {wall:.1f} s, success {o.success.mean():.0%}, "
+                f"  {name} {impl}: execution {wall:.1f} s (nan: one program), "
+                f"success {o.success.mean():.0%}, "
                 f"failures {causes}{same}",
                 flush=True,
             )
@@ -243,7 +265,8 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
           "| of which rollout (s) | success |")  # fmt: skip
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
     for name, hulls, impl, n, feas, setup, wall, roll, succ in rows:
-        print(f"| {name} | {hulls} | {impl} | {n} | {feas:.0%} | {setup:.1f} | {wall:.1f} "
+        wall = "one program" if np.isnan(wall) else f"{wall:.1f}"
+        print(f"| {name} | {hulls} | {impl} | {n} | {feas:.0%} | {setup:.1f} | {wall} "
               f"| {roll:.1f} | {succ:.0%} |")  # fmt: skip
     print(f"\nsetup (scenes, settling, candidates and their feasibility; not timed as the "
           f"sweep): {t_setup:.0f} s")  # fmt: skip
@@ -381,7 +404,9 @@ def main() -> None:
         help="default: 025_mug 003_cracker_box; with --sweep, the paper's 10",
     )
     p.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096])
-    p.add_argument("--impl", nargs="+", default=["jax"], choices=["jax", "warp", "c"])
+    p.add_argument("--impl", nargs="+", default=["jax"], choices=["jax", "warp", "c", ONE_PROGRAM],
+                   help="engines; with --sweep also jax-one: MJX with all the objects' hulls "
+                        "padded to one count and every grasp in one program and batch")  # fmt: skip
     p.add_argument("--steps", type=int, default=STEPS_PER_GRASP,
                    help="steps of each grasp's controls to time (default: all 2600)")  # fmt: skip
     p.add_argument("--c-worlds", type=int, default=0,
@@ -435,10 +460,11 @@ def main() -> None:
             p.error("--caps, --hulls: the sweep runs MJX with PhysicsConfig's defaults")
         if len(set(a.impl)) != len(a.impl):
             p.error("--impl: each impl once")
-
         sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed,
               a.sweep_setup, a.sweep_precompile == "ahead")  # fmt: skip
         return
+    if ONE_PROGRAM in a.impl:
+        p.error(f"--impl {ONE_PROGRAM}: only with --sweep")
     a.objects = a.objects or ["025_mug", "003_cracker_box"]
     if len(a.impl) != 1:
         p.error("--impl takes several values only with --sweep")
