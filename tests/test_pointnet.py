@@ -89,9 +89,10 @@ def test_train_mode_uses_batch_statistics(ref_model, ref_io):
     batch_mean = h.mean(axis=(0, 1))
     np.testing.assert_allclose(bn.mean[...], 0.9 * old_mean + 0.1 * batch_mean, atol=1e-5)
     assert np.abs(train_logits - eval_logits).max() > 1e-2
-    # Scoring always uses the running statistics, whatever the model's mode.
+    # Scoring always uses the running statistics, whatever the model's mode (a jitted call
+    # against an eager one: float32 rounding, 1.4e-6 seen with jaxlib 0.10.2).
     np.testing.assert_allclose(
-        pn.pointnet_score(model, x), jax.nn.softmax(model(x, True))[:, -1], atol=1e-6
+        pn.pointnet_score(model, x), jax.nn.softmax(model(x, True))[:, -1], atol=1e-5
     )
 
 
