@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +13,25 @@ import pytest
 # the command line's persistent compilation cache (jaxgrasp.compile_cache) stays off here,
 # for this process and the command-line subprocesses it starts.
 os.environ.setdefault("JAXGRASP_JAX_CACHE", "off")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """After each test module, drop what it compiled: JAX's caches and the library's own
+    caches (MJX models and runners, jitted scorers, loaded meshes). One pytest process runs
+    every module, and the MJX rollouts' executables alone hold gigabytes."""
+    yield
+    if "jax" not in sys.modules:
+        return
+    import jax
+
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("jaxgrasp") and mod is not None:
+            for obj in list(vars(mod).values()):
+                if callable(getattr(obj, "cache_clear", None)) and hasattr(obj, "cache_info"):
+                    obj.cache_clear()
+    jax.clear_caches()
+    gc.collect()
 
 
 def _require_env_dir(var: str, marker_file: str) -> Path:

@@ -210,11 +210,12 @@ def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
 
     run = engines._many_runner(tuple(scenes), (6, 12))
     assert "body_mass" in run.tables and "geom_rbound" in run.tables
+    many_forward = jax.jit(lambda q, v, k: forward(*run.world(k), q, v))  # k traced: one compile
     for i, scene in enumerate(scenes):
         q, v = (jnp.asarray(x[0], jnp.float32) for x in starts[i])
         with hull_batch.batched_hulls():
             own = jax.jit(partial(forward, engines._mjx_model(scene, "jax"), None))(q, v)
-            many = jax.jit(lambda q, v, k: forward(*run.world(k), q, v))(q, v, i)
+            many = many_forward(q, v, jnp.int32(i))
         np.testing.assert_array_equal(many[3], own[3])  # the same pairs in the same slots
         for a, b in zip(many[:3], own[:3], strict=True):
             np.testing.assert_allclose(a, b, atol=1e-6)

@@ -108,6 +108,48 @@ def _mjx_model(scene: Scene, impl: str):
     return mjx.put_model(scene.model, impl=impl)
 
 
+def _bad_of(scene: Scene):
+    """d -> bool: the world's state is NaN/Inf, moving faster than the success rule's
+    max_speed, or its object beyond max_extent (an exploding state, reported invalid)."""
+    import jax.numpy as jnp
+
+    rule, o = scene.config.success, scene.obj_qpos
+
+    def bad_of(d):
+        finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
+        fast = jnp.abs(d.qvel).max() > rule.max_speed
+        far = jnp.abs(d.qpos[o : o + 3]).max() > rule.max_extent
+        return ~finite | fast | far
+
+    return bad_of
+
+
+def _scan_rollout(mjx, mx, d, controls, segments: tuple[int, ...], bad_of):
+    """MJX steps of data `d` under model `mx` for controls (T, nu) in one `lax.scan` (one
+    compiled step body): (qpos (R, nq), qvel (R, nv)) after each recorded step count of
+    `segments` (written into a small buffer instead of stacking all T states) and whether
+    any state was bad."""
+    import jax
+    import jax.numpy as jnp
+
+    marks = jnp.asarray(segments, jnp.int32)
+    R = len(segments)
+    buf = (jnp.zeros((R,) + d.qpos.shape, d.qpos.dtype),
+           jnp.zeros((R,) + d.qvel.shape, d.qvel.dtype))  # fmt: skip
+
+    def step(carry, xs):
+        d, bad, (qb, vb) = carry
+        u, t = xs
+        d = mjx.step(mx, d.replace(ctrl=u))
+        hit = (marks == t + 1)[:, None]
+        qb, vb = jnp.where(hit, d.qpos[None], qb), jnp.where(hit, d.qvel[None], vb)
+        return (d, bad | bad_of(d), (qb, vb)), None
+
+    steps = jnp.arange(controls.shape[0], dtype=jnp.int32)
+    (_, bad, (qb, vb)), _ = jax.lax.scan(step, (d, jnp.array(False), buf), (controls, steps))
+    return qb, vb, bad
+
+
 @functools.lru_cache(maxsize=16)  # a Table I sweep keeps its 10 scenes' runners
 def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: str = "early"):
     """A jitted (qpos0 (N, nq), qvel0 (N, nv), controls (N, T, nu)) -> (qpos (N, R, nq),
@@ -124,36 +166,11 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: 
 
     mjx = _import_mjx()
     mx = _mjx_model(scene, impl)
-    rule = scene.config.success
-    o = scene.obj_qpos
-
-    def bad_of(d):
-        finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
-        fast = jnp.abs(d.qvel).max() > rule.max_speed
-        far = jnp.abs(d.qpos[o : o + 3]).max() > rule.max_extent
-        return ~finite | fast | far
-
-    marks = jnp.asarray(segments, jnp.int32)
+    bad_of = _bad_of(scene)
 
     def one(qpos0, qvel0, controls):
         d = mjx.make_data(mx, impl=impl).replace(qpos=qpos0, qvel=qvel0)
-        R = len(segments)
-        buf = (jnp.zeros((R,) + d.qpos.shape, d.qpos.dtype),
-               jnp.zeros((R,) + d.qvel.shape, d.qvel.dtype))  # fmt: skip
-
-        # One scan over every step (one compiled step body); the states after the recorded
-        # steps are written into a small buffer instead of stacking all T states.
-        def step(carry, xs):
-            d, bad, (qb, vb) = carry
-            u, t = xs
-            d = mjx.step(mx, d.replace(ctrl=u))
-            hit = (marks == t + 1)[:, None]
-            qb, vb = jnp.where(hit, d.qpos[None], qb), jnp.where(hit, d.qvel[None], vb)
-            return (d, bad | bad_of(d), (qb, vb)), None
-
-        steps = jnp.arange(controls.shape[0], dtype=jnp.int32)
-        (_, bad, (qb, vb)), _ = jax.lax.scan(step, (d, jnp.array(False), buf), (controls, steps))
-        return qb, vb, bad
+        return _scan_rollout(mjx, mx, d, controls, segments, bad_of)
 
     jitted = jax.jit(jax.vmap(one))
     early = impl == "jax" and linesearch == "early"
@@ -266,15 +283,7 @@ def _many_runner(scenes: tuple[Scene, ...], segments: tuple[int, ...], linesearc
     hulls = {k: jnp.asarray(v.reshape((len(scenes), len(mesh_ids)) + v.shape[1:]))
              for k, v in stacked.items()}  # fmt: skip
     base = mxs[0]
-    rule = first.config.success
-    o = first.obj_qpos
-    marks = jnp.asarray(segments, jnp.int32)
-
-    def bad_of(d):
-        finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
-        fast = jnp.abs(d.qvel).max() > rule.max_speed
-        far = jnp.abs(d.qpos[o : o + 3]).max() > rule.max_extent
-        return ~finite | fast | far
+    bad_of = _bad_of(first)
 
     def world(which):
         """(MJX model, hull data) of scene `which` (an int or a traced index); MJX's
@@ -286,23 +295,8 @@ def _many_runner(scenes: tuple[Scene, ...], segments: tuple[int, ...], linesearc
     def one(qpos0, qvel0, controls, which):
         mx, own = world(which)
         d = mjx.make_data(base).replace(qpos=qpos0, qvel=qvel0)
-        R = len(segments)
-        buf = (jnp.zeros((R,) + d.qpos.shape, d.qpos.dtype),
-               jnp.zeros((R,) + d.qvel.shape, d.qvel.dtype))  # fmt: skip
-
-        def step(carry, xs):
-            d, bad, (qb, vb) = carry
-            u, t = xs
-            d = mjx.step(mx, d.replace(ctrl=u))
-            hit = (marks == t + 1)[:, None]
-            qb, vb = jnp.where(hit, d.qpos[None], qb), jnp.where(hit, d.qvel[None], vb)
-            return (d, bad | bad_of(d), (qb, vb)), None
-
-        steps = jnp.arange(controls.shape[0], dtype=jnp.int32)
         with hull_batch.hull_data(mesh_ids, own):
-            (_, bad, (qb, vb)), _ = jax.lax.scan(step, (d, jnp.array(False), buf),
-                                                 (controls, steps))  # fmt: skip
-        return qb, vb, bad
+            return _scan_rollout(mjx, mx, d, controls, segments, bad_of)
 
     jitted = jax.jit(jax.vmap(one))
 
