@@ -19,7 +19,9 @@ os.environ.setdefault("JAXGRASP_JAX_CACHE", "off")
 def _release_compiled_programs():
     """After each test module, drop what it compiled: JAX's caches and the library's own
     caches (MJX models and runners, jitted scorers, loaded meshes). One pytest process runs
-    every module, and the MJX rollouts' executables alone hold gigabytes."""
+    every module, and each XLA CPU executable holds memory mappings of its own: kept, the
+    suite's programs passed Linux's per-process limit (vm.max_map_count, 65530; test_gpd
+    left about 10k, test_sim_jax 20k more) and XLA's compiler aborted for want of memory."""
     yield
     if "jax" not in sys.modules:
         return

@@ -167,8 +167,9 @@ def test_batched_hulls_give_mjx_own_contacts(menagerie_root):
 def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
     """One compiled MJX program for several objects (`engines.rollout_many`: hulls padded to
     one count, the object's data per world) treats each world as the object's own scene: on
-    states of a pinch and lift of each object, the same contacts and accelerations as that
-    scene's own MJX model; and the program steps both worlds."""
+    a state of a pinch and lift of the box padded to the block's hull count, the same
+    contacts and accelerations as the box's own MJX model; and the program steps both
+    worlds."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -210,17 +211,17 @@ def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
 
     run = engines._many_runner(tuple(scenes), (6, 12))
     assert "body_mass" in run.tables and "geom_rbound" in run.tables
-    many_forward = jax.jit(lambda q, v, k: forward(*run.world(k), q, v))  # k traced: one compile
-    for i, scene in enumerate(scenes):
-        q, v = (jnp.asarray(x[0], jnp.float32) for x in starts[i])
-        with hull_batch.batched_hulls():
-            own = jax.jit(partial(forward, engines._mjx_model(scene, "jax"), None))(q, v)
-            many = many_forward(q, v, jnp.int32(i))
-        np.testing.assert_array_equal(many[3], own[3])  # the same pairs in the same slots
-        for a, b in zip(many[:3], own[:3], strict=True):
-            np.testing.assert_allclose(a, b, atol=1e-6)
-        np.testing.assert_allclose(many[4], own[4], rtol=1e-4, atol=1e-2)
-        assert (np.asarray(own[0]) < 0).any()  # in contact
+    # World 1, the padded box, through the block's model with the box's fields and hulls
+    # gathered by a traced index (world 0 gathers the model's own values).
+    q, v = (jnp.asarray(x[0], jnp.float32) for x in starts[1])
+    with hull_batch.batched_hulls():
+        own = jax.jit(partial(forward, engines._mjx_model(scenes[1], "jax"), None))(q, v)
+        many = jax.jit(lambda q, v, k: forward(*run.world(k), q, v))(q, v, jnp.int32(1))
+    np.testing.assert_array_equal(many[3], own[3])  # the same pairs in the same slots
+    for a, b in zip(many[:3], own[:3], strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    np.testing.assert_allclose(many[4], own[4], rtol=1e-4, atol=1e-2)
+    assert (np.asarray(own[0]) < 0).any()  # in contact
 
     qp = np.concatenate([s[0] for s in starts])
     qv = np.concatenate([s[1] for s in starts])
