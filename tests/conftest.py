@@ -15,15 +15,29 @@ import pytest
 os.environ.setdefault("JAXGRASP_JAX_CACHE", "off")
 
 
+# Linux caps a process's memory mappings (vm.max_map_count, 65530 by default), and each XLA
+# CPU executable holds some of its own. One pytest process runs every module: kept, the
+# suite's programs passed the cap (test_gpd left about 10k mappings, test_sim_jax 20k more)
+# and XLA's compiler aborted for want of memory. Past this many, a module's end drops them.
+MAX_KEPT_MAPPINGS = 20_000
+
+
+def _mappings() -> int | None:
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:  # no /proc (macOS): no such cap to keep under
+        return None
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """After each test module, drop what it compiled: JAX's caches and the library's own
-    caches (MJX models and runners, jitted scorers, loaded meshes). One pytest process runs
-    every module, and each XLA CPU executable holds memory mappings of its own: kept, the
-    suite's programs passed Linux's per-process limit (vm.max_map_count, 65530; test_gpd
-    left about 10k, test_sim_jax 20k more) and XLA's compiler aborted for want of memory."""
+    """After a test module, once the process holds more than MAX_KEPT_MAPPINGS memory
+    mappings, drop what was compiled: JAX's caches and the library's own caches (MJX models
+    and runners, jitted scorers, loaded meshes)."""
     yield
-    if "jax" not in sys.modules:
+    n = _mappings()
+    if "jax" not in sys.modules or n is None or n < MAX_KEPT_MAPPINGS:
         return
     import jax
 
