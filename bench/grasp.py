@@ -5,7 +5,7 @@
 The cloud is an evenly sampled built-in object (`--object`, in meters, as a completion gives
 it: no camera, so the GPD images have no shadow channels) with a synthetic per-point std.
 Rows:
-  whole stage   `pipeline.detect_grasps` with the gpd and the pointnet scorer (trained weights
+  whole stage   `detect.detect_grasps` with the gpd and the pointnet scorer (trained weights
                 as shipped; gpd also needs $JAXGRASP_GPD_ROOT for GPD's conv layers): normals,
                 candidates, scoring, top 15 and Algorithm 1, host transfers included.
   its parts     normals (`estimate_cloud_normals`), candidates (`grasp_candidates`) and
@@ -22,7 +22,7 @@ Rows:
                 has no camera, so no shadow channels).
   --image-batch N...  the gpd whole stage again with N grasp images per lax.map step (0: a
                 whole chunk in one vmap; CandidateConfig.image_batch) instead of the
-                backend's default (`pipeline.GPD_IMAGE_BATCH`: CPU 32, else a whole chunk).
+                backend's default (`scorers.GPD_IMAGE_BATCH`: CPU 32, else a whole chunk).
 Compile time = first call minus the median of the next --repeats calls (trace + XLA compile of
 every shape the call meets); run time = that median, each call ended by block_until_ready.
 On a shared CPU each row first waits (up to --max-wait-s) until other jobs use at most
@@ -51,22 +51,22 @@ from jaxgrasp.data.procedural import make_builtin
 from jaxgrasp.data.views import complete_cloud
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.candidates import estimate_cloud_normals, grasp_candidates
-from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, contact_points
-from jaxgrasp.grasp.pipeline import (
+from jaxgrasp.grasp.detect import (
     DEFAULT_NUM,
-    DETECTION_CONFIG,
+    DETECTION_CANDIDATES,
+    DetectConfig,
     detect_grasps,
-    load_scorer,
-    resolve_image_batch,
     score_candidates,
 )
-from jaxgrasp.grasp.rescore import default_w_u, rescore, rescore_arrays
+from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, contact_points
+from jaxgrasp.grasp.rescore import rescore, rescore_arrays
+from jaxgrasp.grasp.scorers import default_w_u, load_scorer, resolve_image_batch
 from jaxgrasp.ops.transforms import random_rotation
 
 TARGET_STAGE_MS, TARGET_STAGE_DEVICE = 50.0, "H100"  # whole grasp stage, issue brief
 TARGET_RESCORE_MS = 1.0  # Algorithm 1 for 15 grasps, any device, issue brief
 TARGET_RESCORE_GRASPS = 15
-FAR_STD_M = (0.002, 0.006)  # the paper's std on the far side of objects (DESIGN.md 1.3)
+FAR_STD_M = (0.002, 0.006)  # the paper's std on the far side of objects: 2 to 6 mm
 
 
 def _block(x):
@@ -131,10 +131,8 @@ def stage_rows(points, std, scorers, config, timer, seed):
         except InputError as e:
             rows.append((f"{scorer}: skipped", None, float("nan"), float("nan"), str(e)))
             continue
-        whole = partial(
-            detect_grasps, points, std, scorer=scorer, seed=seed, scorer_weights=models[scorer],
-            candidate_config=config,
-        )  # fmt: skip
+        whole = partial(detect_grasps, points, std, DetectConfig(scorer=scorer, candidates=config),
+                        key=seed, scorer_model=models[scorer])  # fmt: skip
         times, result = timer(whole)
         n_valid = result.num_valid
         note = f"{n_valid} valid candidates scored, top {len(result)} rescored"
@@ -159,8 +157,8 @@ def image_batch_rows(points, std, batches, config, timer, seed):
     rows = []
     for b in batches:
         cfg = dataclasses.replace(config, image_batch=b or None)
-        whole = partial(detect_grasps, points, std, scorer="gpd", seed=seed,
-                        scorer_weights=model, candidate_config=cfg)  # fmt: skip
+        whole = partial(detect_grasps, points, std, DetectConfig(scorer="gpd", candidates=cfg),
+                        key=seed, scorer_model=model)  # fmt: skip
         times, _ = timer(whole)
         label = "a whole chunk" if not b else f"{b} per step"
         rows.append((f"whole stage (gpd), images {label}", DEFAULT_NUM, *times,
@@ -170,28 +168,31 @@ def image_batch_rows(points, std, batches, config, timer, seed):
 
 def gpd_parts_rows(points, normals, cands, model, timer, seed):
     """The GPD scoring call's parts, each jitted call timed alone on the same hands."""
-    from jaxgrasp.grasp import gpd_image as gi
+    from jaxgrasp.grasp import gpd_images as gi
+    from jaxgrasp.grasp.buckets import pad_indices
+    from jaxgrasp.grasp.gpd_image import DEFAULT_GEOMETRY, geometry_dtype
     from jaxgrasp.grasp.gpd_net import gpd_score
-    from jaxgrasp.grasp.pipeline import _gpd_shadow_points, _padded
+    from jaxgrasp.grasp.gpd_pixels import ORDERS
+    from jaxgrasp.grasp.scorers import gpd_shadow_points
 
-    idx, _ = _padded(np.flatnonzero(np.asarray(cands.valid)))
+    idx, _ = pad_indices(np.flatnonzero(np.asarray(cands.valid)))
     hands = tuple(jnp.asarray(h)[idx] for h in (cands.rotations, cands.samples, cands.bottoms,
                                                cands.centers))  # fmt: skip
     mask = jnp.ones(points.shape[0], bool)
-    sh, shm = (jnp.asarray(x) for x in _gpd_shadow_points(points, None, jax.random.key(seed)))
+    sh, shm = (jnp.asarray(x) for x in gpd_shadow_points(points, None, jax.random.key(seed)))
     g = int(hands[0].shape[0])
     counts = partial(gi.volume_counts, points, mask, sh, shm, *hands,
                      batch_size=min(g, gi.HAND_CHUNK))  # as hand_images counts a chunk
     (c_t, n_pts), rows = timer(lambda: counts()[0]), []
     rows.append(("gpd parts: volume counts", g, *c_t, "one host sync"))
     n_pts = np.asarray(n_pts)
-    real = gi._geometry_dtype(points, hands[0])
+    real = geometry_dtype(points, hands[0])
     batch = min(gi.HAND_CHUNK, g)
-    for order in gi.ORDERS:
+    for order in ORDERS:
         def point_ch(h, n, order=order):
-            return gi._point_images(points, normals, mask, *h, gi.ImageGeometry(), batch, n, order,
-                                    real)  # fmt: skip
-        run = partial(gi._chunked, point_ch, n_pts, hands, gi.HAND_CHUNK, points.shape[0])
+            return gi.point_channel_images(points, normals, mask, *h, DEFAULT_GEOMETRY, batch, n,
+                                           order, real)  # fmt: skip
+        run = partial(gi.by_volume_chunks, point_ch, n_pts, hands, gi.HAND_CHUNK, points.shape[0])
         rows.append((f"gpd parts: point channels, order {order}", g, *timer(run)[0],
                      f"{-(-g // gi.HAND_CHUNK)} chunks, largest volume {n_pts.max()} points"))
     images = gi.hand_images(points, normals, mask, sh, shm, *hands, batch_size=None)
@@ -243,8 +244,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--object", default="mug", help="built-in object to sample (default mug)")
     p.add_argument("--points", type=int, default=8192, help="cloud size (default 8192)")
-    p.add_argument("--samples", type=int, default=DETECTION_CONFIG.num_samples,
-                   help="candidate samples (default: the pipeline's, GPD's 500)")  # fmt: skip
+    p.add_argument("--samples", type=int, default=DETECTION_CANDIDATES.num_samples,
+                   help="candidate samples (default: detection's, GPD's 500)")  # fmt: skip
     p.add_argument("--grasps", type=int, nargs="+", default=[15, 1000],
                    help="grasp counts for Algorithm 1 alone (default 15 1000)")  # fmt: skip
     p.add_argument("--scorers", nargs="+", default=["gpd", "pointnet"],
@@ -271,7 +272,7 @@ def main() -> None:
     if a.repeats < 1 or a.points < 16 or a.samples < 1 or min(a.grasps) < 1:
         p.error("--repeats, --samples and --grasps must be >= 1, --points >= 16")
     points, std = (jnp.asarray(x) for x in make_cloud(a.object, a.points, a.seed))
-    config = dataclasses.replace(DETECTION_CONFIG, num_samples=a.samples)
+    config = dataclasses.replace(DETECTION_CANDIDATES, num_samples=a.samples)
     dev = jax.devices()[0]
     # Other jobs on a shared CPU skew CPU timings; on an accelerator only measure them.
     timer = Timer(a.repeats, a.max_busy, a.max_wait_s if dev.platform == "cpu" else 0.0)

@@ -90,7 +90,7 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
         parts["encode_ms"] = timed(lambda: enc(params, pts), repeats) * 1e3
         parts["decode_ms"] = timed(lambda: dec(params, state, keys), repeats) * 1e3
     if compare_fps:  # the same call and FPS alone, traced with the XLA scan instead
-        from jaxgrasp.ops.fps import _fps, _fps_kernel, fps_kernel
+        from jaxgrasp.ops.fps import KERNEL_MAX_POINTS, farthest_point_sample, fps_kernel
 
         with fps_kernel(False):
             scan_v = jax.jit(vmapped.__wrapped__, static_argnames="graphdef")
@@ -99,11 +99,15 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
                                              repeats) * 1e3  # fmt: skip
         mask = jnp.ones(pts.shape[0], bool)
         n1 = cfg.group_sizes[0]
-        runs = {"scan": lambda: _fps(pts, mask, 0, n1)}
-        if jax.default_backend() == "gpu":
-            runs["kernel"] = lambda: _fps_kernel(pts, mask, 0, n1)
-        for name, fn in runs.items():
-            jax.block_until_ready(fn())
+        # FPS alone, each way: the choice is made when the jitted call is traced (its first
+        # call, inside the block)
+        ways = {"scan": False}
+        if jax.default_backend() == "gpu" and pts.shape[0] <= KERNEL_MAX_POINTS:
+            ways["kernel"] = True
+        for name, kernel in ways.items():
+            fn = partial(jax.jit(farthest_point_sample, static_argnums=1), pts, n1, mask)
+            with fps_kernel(kernel):
+                jax.block_until_ready(fn())
             parts[f"fps_{name}_ms"] = timed(fn, repeats) * 1e3
     if profile:
         from devprof import device_profile  # bench/devprof.py, beside this script

@@ -24,7 +24,7 @@ from jaxgrasp import ops
 
 # Self-kNN neighbourhood as used for normals and DGCNN grouping (see jaxgrasp.ops.normals).
 KNN_K = 16
-# FPS target: 2048 proxies for an n-point input (DESIGN.md: 2048 points in), at most n/4.
+# FPS target: 2048 proxies for an n-point input (the network's 2048 points in), at most n/4.
 FPS_MAX = 2048
 
 

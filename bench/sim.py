@@ -28,7 +28,7 @@ on the same worlds.
 --sweep times the simulation half of Table I instead (eval/table1.py's execution stage):
 for each object, --sweep-trials settled placements x --sweep-grasps grasps each (6 methods x
 5 ranks = 30 by default; here antipodal candidates on the object's mesh that the planner
-accepts, as Table I executes only those: `sweep_grasps`), executed by
+accepts, as Table I executes only those: `sim_sweep.sweep_grasps`), executed by
 `trials.execute_grasps` (IK, 2600 steps, outcome classification) with every --impl given,
 one after the other on the same grasps. The sweep's time is each impl's execution, compile
 included, which is what a fresh sweep costs (MJX compiles every object's rollout ahead,
@@ -44,6 +44,9 @@ H100, compile included.
 MJX's per-mesh collision groups and with its hulls batched (`PhysicsConfig.
 mjx_batch_hulls`, `sim.hull_batch`), then all of them batched on parallel threads.
 
+The worlds, placements and grasps are built by `jaxgrasp.experiments.sim_sweep`; this script
+times and prints.
+
 --c-worlds also times impl "c" (mujoco.rollout on every CPU thread) on the same grasps in
 the same run, so the ratio is measured side by side. Target (issue brief): >= 300 k
 env-steps/s at 4096 worlds with a YCB object on an H100.
@@ -52,6 +55,7 @@ env-steps/s at 4096 worlds with a YCB object on an H100.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import itertools
 import os
@@ -61,117 +65,95 @@ from collections import Counter
 
 import numpy as np
 
-TOP_DOWN = np.stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
+from jaxgrasp.experiments.sim_sweep import make_worlds, one_program_jobs, sweep_setup
+
 STEPS_PER_GRASP = 2600
 GRASPS_PER_TRIAL = 5
-
-
-def top_grasp(scene, obj7) -> np.ndarray:
-    """A top grasp (4, 4) over the settled object's centre, closing across its narrow side."""
-    from jaxgrasp.sim.trials import object_pose
-
-    T = object_pose(obj7)
-    pts = np.asarray(scene.obj.mesh.vertices) @ T[:3, :3].T + T[:3, 3]
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    ext = hi[:2] - lo[:2]
-    c = 0.5 * (lo + hi)
-    yaw = 0.0 if ext[1] <= ext[0] else np.pi / 2  # close along the shorter horizontal side
-    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-    G = np.eye(4)
-    G[:3, :3] = Rz @ TOP_DOWN
-    G[:3, 3] = [c[0], c[1], max(hi[2] - 0.025, 0.02)]
-    return G
-
-
-def make_worlds(scene, n: int, placements: int, seed: int):
-    """(qpos0 (n, nq), controls (n, T, nu), record) of n grasp executions."""
-    from jaxgrasp.sim.arm import plan_grasps
-    from jaxgrasp.sim.phases import grasp_controls, schedule
-    from jaxgrasp.sim.trials import random_placement, scene_qpos, settle
-
-    rng = np.random.default_rng(seed)
-    k = min(n, placements)
-    placed = np.stack([random_placement(scene, rng) for _ in range(k)])
-    obj7, bad = settle(scene, placed, "c")
-    obj7 = obj7[~bad] if (~bad).any() else obj7
-    grasps = np.stack([top_grasp(scene, q) for q in obj7])
-    plan = plan_grasps(scene, grasps)
-    idx = np.resize(np.arange(len(obj7)), n)
-    ctrl = grasp_controls(scene, plan)[idx]
-    qpos0 = scene_qpos(scene, plan.q_pre[idx], obj7[idx])
-    sch = schedule(scene)
-    return qpos0, ctrl, list(sch.record), float(plan.reachable.mean())
-
-
-SWEEP_CANDIDATES = 1000  # antipodal candidates per object for --sweep, best first
-
-
-def sweep_grasps(scene, obj7, per: int, seed: int) -> tuple[np.ndarray, float]:
-    """(B, per, 4, 4) world-frame grasps that the planner accepts (`trials.feasible_grasps`),
-    as Table I executes them: antipodal candidates on the object's surface (`detect_grasps`
-    on 4096 points of its mesh, best first), moved with each placement, the first `per`
-    feasible ones (repeated when fewer; with none, the top grasp, refused like a real one).
-    Also the share of candidates that were feasible."""
-    from jaxgrasp.data.views import complete_cloud
-    from jaxgrasp.grasp.pipeline import detect_grasps
-    from jaxgrasp.sim.trials import feasible_grasps, object_pose
-
-    cloud = complete_cloud(scene.obj.mesh, 4096).astype(np.float32)
-    cands = detect_grasps(cloud, scorer="antipodal", num=SWEEP_CANDIDATES, seed=seed).poses
-    out, shares = np.zeros((len(obj7), per, 4, 4)), []
-    for b, q in enumerate(obj7):
-        world = object_pose(q) @ cands
-        ok, _ = feasible_grasps(scene, np.repeat(q[None], len(world), axis=0), world)
-        shares.append(ok.mean() if len(ok) else 0.0)
-        pick = world[ok][:per] if ok.any() else top_grasp(scene, q)[None]
-        out[b] = pick[np.resize(np.arange(len(pick)), per)]
-    return out, float(np.mean(shares))
-
-
-def scene_signature(scene) -> np.ndarray:
-    """What a stored sweep setup depends on beyond the object's name: the model's sizes, the
-    object's hull count and total mass (float64)."""
-    m = scene.model
-    return np.array([m.nq, m.nbody, m.ngeom, len(scene.obj.hulls), float(m.body_mass.sum())])
-
-
-def sweep_setup(scene, name: str, trials: int, per: int, seed: int, cache: str | None):
-    """(obj7 (B, 7), settle-invalid (B,), grasps (B, per, 4, 4), feasible share, seconds) of
-    one object's sweep: random placements settled by the C engine, then `sweep_grasps`.
-
-    With `cache` (an .npz), an object already in it for the same trials, grasps, seed and
-    scene (`scene_signature`) is read from it instead (seconds 0); a new or changed one is
-    computed and stored. The file is written to a temporary name and renamed, so an
-    interrupted run leaves the last whole file."""
-    from jaxgrasp.sim.trials import random_placement, settle
-
-    key = f"{name}/{trials}x{per}/seed{seed}"
-    stored = {}
-    if cache and os.path.exists(cache):
-        with np.load(cache) as z:
-            stored = {k: z[k] for k in z.files}
-    same_scene = np.array_equal(stored.get(f"{key}/scene", []), scene_signature(scene))
-    if f"{key}/grasps" in stored and same_scene:
-        feasible = float(stored[f"{key}/feasible"])
-        return stored[f"{key}/obj7"], stored[f"{key}/bad"], stored[f"{key}/grasps"], feasible, 0.0
-    t = time.perf_counter()
-    rng = np.random.default_rng(seed)  # placements only; candidates draw from `seed`
-    placed = np.stack([random_placement(scene, rng) for _ in range(trials)])
-    obj7, bad = settle(scene, placed, "c")
-    grasps, feasible = sweep_grasps(scene, obj7, per, seed)
-    seconds = time.perf_counter() - t
-    if cache:
-        stored.update({f"{key}/obj7": obj7, f"{key}/bad": bad, f"{key}/grasps": grasps,
-                       f"{key}/feasible": np.float64(feasible),
-                       f"{key}/scene": scene_signature(scene)})  # fmt: skip
-        tmp = f"{cache}.tmp.npz"
-        np.savez_compressed(tmp, **stored)
-        os.replace(tmp, cache)
-    return obj7, bad, grasps, feasible, seconds
-
-
 # --sweep --impl jax-one: MJX with every object in one program (`trials.execute_many`).
 ONE_PROGRAM = "jax-one"
+
+
+# ------------------------------------------------------------------------------- --sweep
+
+
+def _setups(objects, trials: int, per: int, seed: int, cache: str | None) -> list[tuple]:
+    """(name, scene, SweepSetup, setup wall s) per object; the wall time includes the scene."""
+    from jaxgrasp.sim.scene import scene_for
+
+    setups = []
+    for name in objects:
+        t = time.perf_counter()
+        scene = scene_for(name)
+        setup = sweep_setup(scene, name, trials, per, seed, cache)
+        wall = time.perf_counter() - t
+        cached = "" if setup.seconds else " (the scene; placements and grasps read from the file)"
+        print(f"  {name}: setup {wall:.1f} s{cached}", flush=True)
+        setups.append((name, scene, setup, wall))
+    return setups
+
+
+def _precompile(setups, impls, rows: int) -> dict[str, float]:
+    """Wall seconds of compiling every object's rollout ahead, per MJX impl (0: none)."""
+    from jaxgrasp.sim.trials import precompile_executions
+
+    t_pre = {impl: 0.0 for impl in impls}
+    for impl in impls:
+        if impl not in ("c", ONE_PROGRAM):
+            t_pre[impl] = precompile_executions([(s[1], rows) for s in setups], impl)
+            print(f"  {impl}: compiled the {len(setups)} objects' rollouts ahead in "
+                  f"{t_pre[impl]:.1f} s (traced in turn, compiled on parallel threads)",
+                  flush=True)  # fmt: skip
+    return t_pre
+
+
+def _one_program(setups) -> tuple[dict, float]:
+    """Every object in one MJX program (one compile, one batch): executions by name, and
+    the wall seconds of padding, compile and rollout."""
+    from jaxgrasp.sim.trials import execute_many
+
+    t = time.perf_counter()
+    jobs, hulls = one_program_jobs([s[:3] for s in setups])
+    t_pad = time.perf_counter() - t
+    shared = dict(zip([s[0] for s in setups], execute_many(jobs), strict=True))
+    wall = time.perf_counter() - t
+    print(f"  {ONE_PROGRAM}: all {len(setups)} objects padded to {hulls} hulls ({t_pad:.1f} s) "
+          f"and executed in one program: {wall:.1f} s, compile included", flush=True)  # fmt: skip
+    return shared, wall
+
+
+def _run_impl(impl, setups, per_trial: int, first: str, first_of: dict, agree: list | None):
+    """One impl's executions of every object's grasps: (table rows, wall seconds). The first
+    impl (`first`, agree None) fills first_of (outcome per grasp); the others count in
+    agree [same outcome, grasps] their agreement with it."""
+    from jaxgrasp.sim.trials import execute_grasps
+
+    rows, total, shared = [], 0.0, None
+    if impl == ONE_PROGRAM:
+        shared, total = _one_program(setups)
+    for name, scene, s, setup in setups:
+        t = time.perf_counter()
+        if shared is not None:
+            ex, wall = shared[name], float("nan")
+        else:
+            ex = execute_grasps(scene, s.obj7, s.grasps, None, impl, settle_invalid=s.bad)
+            wall = time.perf_counter() - t
+            total += wall
+        o = ex.outcomes
+        roll = ex.seconds.get("rollout", float("nan"))
+        rows.append((name, len(scene.obj.hulls), impl, per_trial, s.feasible, setup, wall,
+                     roll, float(o.success.mean())))  # fmt: skip
+        causes = dict(Counter(o.cause[~o.success].astype(str).tolist()))
+        same = ""
+        if agree is None:
+            first_of[name] = o.cause.astype(str)
+        else:
+            hits = int((o.cause.astype(str) == first_of[name]).sum())
+            agree[0] += hits
+            agree[1] += first_of[name].size
+            same = f", same outcome as {first}: {hits}/{first_of[name].size}"
+        print(f"  {name} {impl}: execution {wall:.1f} s (nan: one program), "
+              f"success {o.success.mean():.0%}, failures {causes}{same}", flush=True)  # fmt: skip
+    return rows, total
 
 
 def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = None,
@@ -187,75 +169,22 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
     object compiles at its first rollout. impl "jax-one" is MJX with every object's hulls
     padded to the largest count and all 10 x `trials` x `per` grasps in one program and one
     batch (`trials.execute_many`): one trace and compile, timed with the rollout."""
+    setups = _setups(objects, trials, per, seed, cache)
+    t_pre = _precompile(setups, impls, trials * per) if precompile else {i: 0.0 for i in impls}
+    t_all, rows, first_of = dict(t_pre), [], {}
+    agree = {impl: [0, 0] for impl in impls[1:]}  # same outcome as impls[0], grasps
+    for impl in impls:  # impl by impl: a GPU sweep's wall time is not shared with the CPU's
+        got, wall = _run_impl(impl, setups, trials * per, impls[0], first_of, agree.get(impl))
+        rows += got
+        t_all[impl] += wall
+    _print_sweep(rows, objects, trials, per, sum(s[3] for s in setups), t_all, t_pre, agree,
+                 impls[0])  # fmt: skip
+
+
+def _print_sweep(rows, objects, trials, per, t_setup, t_all, t_pre, agree, first) -> None:
     import jax
     import mujoco
 
-    from jaxgrasp.sim.scene import padded_scene_for, scene_for
-    from jaxgrasp.sim.trials import execute_grasps, execute_many, precompile_executions
-
-    rows, t_setup, setups = [], 0.0, []
-    t_all = {impl: 0.0 for impl in impls}
-    agree = {impl: [0, 0] for impl in impls[1:]}  # same outcome as impls[0], grasps
-    for name in objects:
-        t = time.perf_counter()
-        scene = scene_for(name)
-        obj7, bad, grasps, feasible, seconds = sweep_setup(scene, name, trials, per, seed, cache)
-        setup = time.perf_counter() - t
-        t_setup += setup
-        cached = "" if seconds else " (the scene; placements and grasps read from the file)"
-        print(f"  {name}: setup {setup:.1f} s{cached}", flush=True)
-        setups.append((name, scene, obj7, bad, grasps, feasible, setup))
-    t_pre = {impl: 0.0 for impl in impls}
-    if precompile:
-        for impl in impls:
-            if impl not in ("c", ONE_PROGRAM):
-                t_pre[impl] = precompile_executions([(s[1], trials * per) for s in setups], impl)
-                t_all[impl] += t_pre[impl]
-                print(f"  {impl}: compiled the {len(setups)} objects' rollouts ahead in "
-                      f"{t_pre[impl]:.1f} s (traced in turn, compiled on parallel threads)",
-                      flush=True)  # fmt: skip
-    first_of = {}
-    for impl in impls:  # impl by impl: a GPU sweep's wall time is not shared with the CPU's
-        shared = {}
-        if impl == ONE_PROGRAM:  # every object in one MJX program (one compile, one batch)
-            t = time.perf_counter()
-            hulls = max(len(s[1].obj.hulls) for s in setups)
-            jobs = [(padded_scene_for(s[0], max(hulls, 2)), s[2], s[4], None, s[3])
-                    for s in setups]  # fmt: skip
-            t_pad = time.perf_counter() - t
-            shared = dict(zip([s[0] for s in setups], execute_many(jobs), strict=True))
-            t_all[impl] += time.perf_counter() - t
-            print(f"  {impl}: all {len(setups)} objects padded to {hulls} hulls ({t_pad:.1f} s) "
-                  f"and executed in one program: {t_all[impl]:.1f} s, compile included",
-                  flush=True)  # fmt: skip
-        for name, scene, obj7, bad, grasps, feasible, setup in setups:
-            t = time.perf_counter()
-            if impl == ONE_PROGRAM:
-                ex, wall = shared[name], float("nan")
-            else:
-                ex = execute_grasps(scene, obj7, grasps, None, impl, settle_invalid=bad)
-                wall = time.perf_counter() - t
-                t_all[impl] += wall
-            o = ex.outcomes
-            roll = ex.seconds.get("rollout", float("nan"))
-            rows.append((name, len(scene.obj.hulls), impl, trials * per, feasible, setup, wall,
-                         roll, float(o.success.mean())))  # fmt: skip
-            causes = dict(Counter(o.cause[~o.success].astype(str).tolist()))
-            same = ""
-            if impl == impls[0]:
-                first_of[name] = o.cause.astype(str)
-            else:
-                first = first_of[name]
-                hits = int((o.cause.astype(str) == first).sum())
-                agree[impl][0] += hits
-                agree[impl][1] += first.size
-                same = f", same outcome as {impls[0]}: {hits}/{first.size}"
-            print(
-                f"  {name} {impl}: execution {wall:.1f} s (nan: one program), "
-                f"success {o.success.mean():.0%}, "
-                f"failures {causes}{same}",
-                flush=True,
-            )
     dev = jax.devices()[0].device_kind
     print(f"\nTable I execution sweep: {len(objects)} objects x {trials} trials x {per} grasps "
           f"of {STEPS_PER_GRASP} steps; jax on {dev}, c on {os.cpu_count()} CPU threads; "
@@ -278,18 +207,52 @@ def sweep(objects, trials: int, per: int, impls, seed: int, cache: str | None = 
         (i1, a), (i2, b) = t_all.items()
         print(f"impl {i2} took {b / a:.2f}x the wall time of impl {i1}")
     for impl, (hits, n) in agree.items():
-        print(f"impl {impl} gave impl {impls[0]}'s outcome (success or failure cause) on "
+        print(f"impl {impl} gave impl {first}'s outcome (success or failure cause) on "
               f"{hits} of {n} grasps ({hits / max(n, 1):.1%})")  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- --compile
+
+
+def _timed(fn, *args):
+    """(fn(*args), its wall seconds)."""
+    t = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t
+
+
+def _compile_table(objects, rows: int, impl: str, configs) -> list[list]:
+    """Per object: [name, hulls, per-mesh trace s, compile s, batched trace s, compile s]."""
+    import jax
+
+    from jaxgrasp.sim import engines
+    from jaxgrasp.sim.phases import schedule
+    from jaxgrasp.sim.scene import scene_for
+
+    table = []
+    for name in objects:
+        row = [name, None]
+        for batch in (False, True):
+            scene = scene_for(name, configs[batch])
+            row[1] = len(scene.obj.hulls)
+            trace = engines.rollout_tracer(scene, schedule(scene).record, impl)
+            low, traced = _timed(trace, rows)
+            row += [traced, _timed(low.compile)[1]]
+            jax.clear_caches()
+            engines.clear_rollout_cache()
+        table.append(row)
+        print(f"  {name}: per-mesh {row[2]:.1f} + {row[3]:.1f} s, batched {row[4]:.1f} + "
+              f"{row[5]:.1f} s (trace + compile)", flush=True)  # fmt: skip
+    return table
 
 
 def compile_ahead(objects, rows: int, impl: str) -> None:
     """The MJX compile of the sweep's execution rollouts (rows worlds x 2600 steps per
-    object), side by side in one run: each object traced (`run.lower`) and compiled alone
-    with MJX's per-mesh collision groups and with its hulls batched
+    object), side by side in one run: each object traced (`engines.lower_rollout`) and
+    compiled alone with MJX's per-mesh collision groups and with its hulls batched
     (`PhysicsConfig.mjx_batch_hulls`); then, batched, every object traced in turn and all
     compiled together on threads (`engines.precompile`'s way). JAX's in-memory caches are
     cleared between, and its persistent cache is off, so each compile is XLA's own."""
-    import dataclasses
     from concurrent.futures import ThreadPoolExecutor
 
     import jax
@@ -304,37 +267,19 @@ def compile_ahead(objects, rows: int, impl: str) -> None:
     base = SimConfig()
     configs = {batch: dataclasses.replace(base, physics=dataclasses.replace(
         base.physics, mjx_batch_hulls=batch)) for batch in (False, True)}  # fmt: skip
-
-    def lower(scene):
-        record = schedule(scene).record
-        run = engines._mjx_runner(scene, impl, record, "early")
-        t = time.perf_counter()
-        return run.lower(rows, record[-1]), time.perf_counter() - t
-
-    def build(low):
-        t = time.perf_counter()
-        low.compile()
-        return time.perf_counter() - t
-
-    table = []
+    table = _compile_table(objects, rows, impl, configs)
+    lows = []
     for name in objects:
-        row = [name, None]
-        for batch in (False, True):
-            scene = scene_for(name, configs[batch])
-            row[1] = len(scene.obj.hulls)
-            low, traced = lower(scene)
-            row += [traced, build(low)]
-            jax.clear_caches()
-            engines._mjx_runner.cache_clear()
-        table.append(row)
-        print(f"  {name}: per-mesh {row[2]:.1f} + {row[3]:.1f} s, batched {row[4]:.1f} + "
-              f"{row[5]:.1f} s (trace + compile)", flush=True)  # fmt: skip
-    lows = [lower(scene_for(name, configs[True])) for name in objects]
+        scene = scene_for(name, configs[True])
+        trace = engines.rollout_tracer(scene, schedule(scene).record, impl)
+        lows.append(_timed(trace, rows))
     threads = min(len(objects), os.cpu_count() or 1)
-    t = time.perf_counter()
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(build, [low for low, _ in lows]))
-    threaded = time.perf_counter() - t
+
+    def compile_all():
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(lambda low: low.compile(), [low for low, _ in lows]))
+
+    threaded = _timed(compile_all)[1]
     print(f"\nMJX execution rollouts ({rows} worlds x {STEPS_PER_GRASP} steps), impl {impl} on "
           f"{jax.devices()[0].device_kind}, {os.cpu_count()} CPU threads; MuJoCo "
           f"{mujoco.__version__}, JAX {jax.__version__}; {datetime.date.today().isoformat()}\n")
@@ -350,6 +295,9 @@ def compile_ahead(objects, rows: int, impl: str) -> None:
           f"batched, traced in turn ({sum(x for _, x in lows):.1f} s) and compiled on "
           f"{threads} threads: {threaded:.1f} s of compile against {tot[3]:.1f} s one after "
           f"another ({tot[3] / threaded:.2f}x)")  # fmt: skip
+
+
+# ------------------------------------------------------------------------------ worlds
 
 
 def _caps(text: str) -> tuple[int, int]:
@@ -395,14 +343,104 @@ def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
     return max(times[0] - run, 0.0), run, float(out.invalid.mean())
 
 
-def main() -> None:
+def bench_worlds(a, default_caps) -> tuple[list[tuple], dict]:
+    """Time every (object, worlds, caps, hulls, line search) of the arguments: table rows
+    (object, hulls, impl label, worlds, compile s, run s, invalid share, reachable share)
+    and impl jax's run seconds by (object, worlds, line search, caps, hulls)."""
+    from jaxgrasp.sim.scene import scene_for
+
+    rows, jax_runs = [], {}
+    for name in a.objects:
+        scene = scene_for(name)
+        hulls = len(scene.obj.hulls)
+        qpos0, ctrl, _, reach = make_worlds(scene, max(a.worlds + [a.c_worlds]), a.placements,
+                                            a.seed)  # fmt: skip
+        for n, caps, hm in itertools.product(a.worlds, a.caps, a.hulls):
+            same = caps == default_caps and hm == "batched"
+            capped = scene if same else scene_for(name, with_caps(*caps, hm == "batched"))
+            for ls in a.linesearch if a.impl == "jax" else ["early"]:
+                comp, run, bad = time_rollout(capped, qpos0[:n], ctrl[:n], a.steps, a.impl,
+                                              a.repeats, ls)  # fmt: skip
+                impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
+                if a.impl == "jax":
+                    impl += f", {caps_label(caps)}, {hm} hulls"
+                    jax_runs[name, n, ls, caps, hm] = run
+                rows.append((name, hulls, impl, n, comp, run, bad, reach))
+                print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s",
+                      flush=True)  # fmt: skip
+        if a.c_worlds:
+            comp, run, bad = time_rollout(scene, qpos0[: a.c_worlds], ctrl[: a.c_worlds],
+                                          a.steps, "c", a.repeats)  # fmt: skip
+            rows.append((name, hulls, "c", a.c_worlds, comp, run, bad, reach))
+            print(f"  {name} c {a.c_worlds}: run {run:.2f} s", flush=True)
+    return rows, jax_runs
+
+
+def _print_ratios(jax_runs) -> None:
+    """impl jax's run-time ratios of the variants timed side by side."""
+    for (name, n, ls, caps, hm), run in jax_runs.items():
+        if ls == "mjx" and (name, n, "early", caps, hm) in jax_runs:
+            early = jax_runs[name, n, "early", caps, hm]
+            print(f"\n{name}, {n} worlds, {caps_label(caps)}, {hm} hulls: MJX's own line "
+                  f"search / early exit = {run / early:.2f}x run time")  # fmt: skip
+        if caps != (-1, -1) and (name, n, ls, (-1, -1), hm) in jax_runs:
+            print(f"\n{name}, {n} worlds, {ls} ls, {hm} hulls: no caps / {caps_label(caps)} = "
+                  f"{jax_runs[name, n, ls, (-1, -1), hm] / run:.2f}x run time")  # fmt: skip
+        if hm == "batched" and (name, n, ls, caps, "per-mesh") in jax_runs:
+            print(f"\n{name}, {n} worlds, {ls} ls, {caps_label(caps)}: per-mesh / batched "
+                  f"hulls = {jax_runs[name, n, ls, caps, 'per-mesh'] / run:.2f}x run time")
+
+
+def print_worlds(rows, jax_runs, a) -> None:
+    import jax
+    import mujoco
+
+    where = jax.devices()[0].device_kind if a.impl != "c" else "CPU"
+    print(f"\ngrasp executions, {a.steps} steps each (dt 0.002 s); {where}; impl c on "
+          f"{os.cpu_count()} CPU threads; MuJoCo {mujoco.__version__}, JAX {jax.__version__}; "
+          f"{datetime.date.today().isoformat()}\n")  # fmt: skip
+    print("| object | hulls | impl | worlds | compile (s) | run (s) | env-steps/s "
+          "| trials/min | invalid | ratio to c |")  # fmt: skip
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    c_rate = {r[0]: r[3] * a.steps / r[5] for r in rows if r[2] == "c"}
+    for name, hulls, impl, n, comp, run, bad, _ in rows:
+        rate = n * a.steps / run
+        tpm = 60 * n / GRASPS_PER_TRIAL / (run * STEPS_PER_GRASP / a.steps)
+        ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
+        print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
+              f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
+    _print_ratios(jax_runs)
+    reach = {r[0]: r[7] for r in rows}
+    print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
+
+
+# ------------------------------------------------------------------------------- command
+
+
+def _add_sweep_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sweep", action="store_true",
+                   help="time Table I's execution stage (see above); --impl takes several "
+                        "values here, and --objects defaults to the paper's 10")  # fmt: skip
+    p.add_argument("--sweep-trials", type=int, default=10)
+    p.add_argument("--sweep-grasps", type=int, default=30, help="grasps per trial")
+    p.add_argument("--sweep-setup", default=None, metavar="NPZ",
+                   help="--sweep: keep each object's settled placements and grasps in this "
+                        "file and reuse them (the setup is computed once, e.g. on a CPU, and "
+                        "the execution timed elsewhere on the same grasps)")  # fmt: skip
+    p.add_argument("--sweep-precompile", choices=["ahead", "off"], default="ahead",
+                   help="--sweep, MJX: compile every object's rollout ahead on parallel "
+                        "threads (ahead) or each at its first call (off)")  # fmt: skip
+    p.add_argument("--compile", action="store_true",
+                   help="time only the MJX compile of the sweep's execution rollouts, per-mesh "
+                        "and batched hulls, then all batched on threads, side by side "
+                        "(--objects, default the paper's 10; --sweep-trials x --sweep-grasps "
+                        "worlds)")  # fmt: skip
+
+
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--objects",
-        nargs="+",
-        default=None,
-        help="default: 025_mug 003_cracker_box; with --sweep, the paper's 10",
-    )
+    p.add_argument("--objects", nargs="+", default=None,
+                   help="default: 025_mug 003_cracker_box; with --sweep, the paper's 10")
     p.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096])
     p.add_argument("--impl", nargs="+", default=["jax"], choices=["jax", "warp", "c", ONE_PROGRAM],
                    help="engines; with --sweep also jax-one: MJX with all the objects' hulls "
@@ -425,44 +463,15 @@ def main() -> None:
     p.add_argument("--placements", type=int, default=64, help="settled poses, tiled")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sweep", action="store_true",
-                   help="time Table I's execution stage (see above); --impl takes several "
-                        "values here, and --objects defaults to the paper's 10")  # fmt: skip
-    p.add_argument("--sweep-trials", type=int, default=10)
-    p.add_argument("--sweep-grasps", type=int, default=30, help="grasps per trial")
-    p.add_argument("--sweep-setup", default=None, metavar="NPZ",
-                   help="--sweep: keep each object's settled placements and grasps in this "
-                        "file and reuse them (the setup is computed once, e.g. on a CPU, and "
-                        "the execution timed elsewhere on the same grasps)")  # fmt: skip
-    p.add_argument("--sweep-precompile", choices=["ahead", "off"], default="ahead",
-                   help="--sweep, MJX: compile every object's rollout ahead on parallel "
-                        "threads (ahead) or each at its first call (off)")  # fmt: skip
-    p.add_argument(
-        "--compile",
-        action="store_true",
-        help="time only the MJX compile of the sweep's execution rollouts, per-mesh and "
-        "batched hulls, then all batched on threads, side by side (--objects, default "
-        "the paper's 10; --sweep-trials x --sweep-grasps worlds)",
-    )
-    a = p.parse_args()
-    if a.compile:
-        from jaxgrasp.data.ycb import PAPER_OBJECTS
+    _add_sweep_args(p)
+    return p
 
-        if a.impl == ["c"] or len(a.impl) != 1:
-            p.error("--compile: one MJX impl (jax or warp)")
-        compile_ahead(a.objects or list(PAPER_OBJECTS), a.sweep_trials * a.sweep_grasps,
-                      a.impl[0])  # fmt: skip
-        return
-    if a.sweep:
-        from jaxgrasp.data.ycb import PAPER_OBJECTS
 
-        if a.caps != [None] or a.hulls != ["batched"]:
-            p.error("--caps, --hulls: the sweep runs MJX with PhysicsConfig's defaults")
-        if len(set(a.impl)) != len(a.impl):
-            p.error("--impl: each impl once")
-        sweep(a.objects or list(PAPER_OBJECTS), a.sweep_trials, a.sweep_grasps, a.impl, a.seed,
-              a.sweep_setup, a.sweep_precompile == "ahead")  # fmt: skip
-        return
+def _check_worlds_args(p: argparse.ArgumentParser, a) -> tuple[int, int]:
+    """Check the step-rate benchmark's arguments (in place: one impl, caps resolved);
+    returns PhysicsConfig's default caps."""
+    from jaxgrasp.sim.config import PhysicsConfig
+
     if ONE_PROGRAM in a.impl:
         p.error(f"--impl {ONE_PROGRAM}: only with --sweep")
     a.objects = a.objects or ["025_mug", "003_cracker_box"]
@@ -473,74 +482,37 @@ def main() -> None:
         p.error("--caps applies to impl jax only")
     if a.impl != "jax" and a.hulls != ["batched"]:
         p.error("--hulls applies to impl jax only")
-    from jaxgrasp.sim.config import PhysicsConfig
-
     physics = PhysicsConfig()
     default_caps = (physics.mjx_max_geom_pairs, physics.mjx_max_contact_points)
     a.caps = [default_caps if c is None else c for c in a.caps]
     if not 1 <= a.steps <= STEPS_PER_GRASP:
         p.error(f"--steps must be in 1..{STEPS_PER_GRASP}")
+    return default_caps
 
-    import jax
-    import mujoco
 
-    from jaxgrasp.sim.scene import scene_for
+def main() -> None:
+    p = parser()
+    a = p.parse_args()
+    if a.compile or a.sweep:
+        from jaxgrasp.data.ycb import PAPER_OBJECTS
 
-    dev = jax.devices()[0]
-    rows = []
-    jax_runs = {}  # (object, worlds, line search, caps) -> run time of impl jax
-    for name in a.objects:
-        scene = scene_for(name)
-        hulls = len(scene.obj.hulls)
-        qpos0, ctrl, _, reach = make_worlds(scene, max(a.worlds + [a.c_worlds]), a.placements,
-                                            a.seed)  # fmt: skip
-        for n in a.worlds:
-            for caps, hm in itertools.product(a.caps, a.hulls):
-                same = caps == default_caps and hm == "batched"
-                capped = scene if same else scene_for(name, with_caps(*caps, hm == "batched"))
-                for ls in a.linesearch if a.impl == "jax" else ["early"]:
-                    comp, run, bad = time_rollout(capped, qpos0[:n], ctrl[:n], a.steps, a.impl,
-                                                  a.repeats, ls)  # fmt: skip
-                    impl = f"jax ({ls} ls)" if a.impl == "jax" else a.impl
-                    if a.impl == "jax":
-                        impl += f", {caps_label(caps)}, {hm} hulls"
-                    rows.append((name, hulls, impl, n, comp, run, bad, reach))
-                    if a.impl == "jax":
-                        jax_runs[name, n, ls, caps, hm] = run
-                    print(f"  {name} {impl} {n}: compile {comp:.1f} s, run {run:.2f} s",
-                          flush=True)  # fmt: skip
-        if a.c_worlds:
-            comp, run, bad = time_rollout(scene, qpos0[: a.c_worlds], ctrl[: a.c_worlds],
-                                          a.steps, "c", a.repeats)  # fmt: skip
-            rows.append((name, hulls, "c", a.c_worlds, comp, run, bad, reach))
-            print(f"  {name} c {a.c_worlds}: run {run:.2f} s", flush=True)
-    where = dev.device_kind if a.impl != "c" else "CPU"
-    print(f"\ngrasp executions, {a.steps} steps each (dt 0.002 s); {where}; impl c on "
-          f"{os.cpu_count()} CPU threads; MuJoCo {mujoco.__version__}, JAX {jax.__version__}; "
-          f"{datetime.date.today().isoformat()}\n")  # fmt: skip
-    print("| object | hulls | impl | worlds | compile (s) | run (s) | env-steps/s "
-          "| trials/min | invalid | ratio to c |")  # fmt: skip
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
-    c_rate = {r[0]: r[3] * a.steps / r[5] for r in rows if r[2] == "c"}
-    for name, hulls, impl, n, comp, run, bad, _ in rows:
-        rate = n * a.steps / run
-        tpm = 60 * n / GRASPS_PER_TRIAL / (run * STEPS_PER_GRASP / a.steps)
-        ratio = f"{rate / c_rate[name]:.1f}x" if name in c_rate and impl != "c" else ""
-        print(f"| {name} | {hulls} | {impl} | {n} | {comp:.1f} | {run:.2f} | {rate:,.0f} "
-              f"| {tpm:,.0f} | {bad:.1%} | {ratio} |")  # fmt: skip
-    for (name, n, ls, caps, hm), run in jax_runs.items():
-        if ls == "mjx" and (name, n, "early", caps, hm) in jax_runs:
-            early = jax_runs[name, n, "early", caps, hm]
-            print(f"\n{name}, {n} worlds, {caps_label(caps)}, {hm} hulls: MJX's own line "
-                  f"search / early exit = {run / early:.2f}x run time")  # fmt: skip
-        if caps != (-1, -1) and (name, n, ls, (-1, -1), hm) in jax_runs:
-            print(f"\n{name}, {n} worlds, {ls} ls, {hm} hulls: no caps / {caps_label(caps)} = "
-                  f"{jax_runs[name, n, ls, (-1, -1), hm] / run:.2f}x run time")  # fmt: skip
-        if hm == "batched" and (name, n, ls, caps, "per-mesh") in jax_runs:
-            print(f"\n{name}, {n} worlds, {ls} ls, {caps_label(caps)}: per-mesh / batched "
-                  f"hulls = {jax_runs[name, n, ls, caps, 'per-mesh'] / run:.2f}x run time")
-    reach = {r[0]: r[7] for r in rows}
-    print("\nreachable top grasps (IK): " + ", ".join(f"{k} {v:.0%}" for k, v in reach.items()))
+        objects = a.objects or list(PAPER_OBJECTS)
+    if a.compile:
+        if a.impl == ["c"] or len(a.impl) != 1:
+            p.error("--compile: one MJX impl (jax or warp)")
+        compile_ahead(objects, a.sweep_trials * a.sweep_grasps, a.impl[0])
+        return
+    if a.sweep:
+        if a.caps != [None] or a.hulls != ["batched"]:
+            p.error("--caps, --hulls: the sweep runs MJX with PhysicsConfig's defaults")
+        if len(set(a.impl)) != len(a.impl):
+            p.error("--impl: each impl once")
+        sweep(objects, a.sweep_trials, a.sweep_grasps, a.impl, a.seed, a.sweep_setup,
+              a.sweep_precompile == "ahead")  # fmt: skip
+        return
+    default_caps = _check_worlds_args(p, a)
+    rows, jax_runs = bench_worlds(a, default_caps)
+    print_worlds(rows, jax_runs, a)
 
 
 if __name__ == "__main__":

@@ -8,10 +8,10 @@ holds 10 YCB clouds (single views and 8192-point full clouds), GPD's recorded st
 threads. We run on the same clouds with the same hand (hand_geometry_2f85.cfg, checked
 against `gripper.GPD_2F85_REFERENCE`) and the same number of samples:
 
-  preprocessing  GPD's voxelisation (3 mm cells, each point snapped to its cell's corner
-                 min + 3 mm * floor((p - min) / 3 mm)), each cell once. GPD keeps most repeats
-                 (its std::set comparator, "differs in x, y or z", is not a strict weak order,
-                 so a repeat is caught only next to its twin in the tree); they weigh in its
+  preprocessing  GPD's voxelisation (`gpd_reference.gpd_voxelize`: 3 mm cells, each point snapped to
+                 its cell's corner min + 3 mm * floor((p - min) / 3 mm)), each cell once. GPD keeps
+                 most repeats (its std::set comparator, "differs in x, y or z", is not a strict weak
+                 order, so a repeat is caught only next to its twin in the tree); they weigh in its
                  normals and frames but add no geometry. Not timed on either side.
   normals        `estimate_cloud_normals` (--normals: radius, GPD's 3 cm PCA; or knn, k
                  nearest neighbours) facing the run's camera; for the full clouds GPD's
@@ -19,9 +19,9 @@ against `gripper.GPD_2F85_REFERENCE`) and the same number of samples:
                  `centered_at_origin`), so we do the same.
   candidates     `grasp_candidates` with GPD's search parameters, GPD's aperture filter and no
                  antipodal filter (as GPD's detector), `--samples` random samples.
-  images         GPD's 15-channel images (`gpd_image.hand_images`) of the valid candidates,
-                 padded as the pipeline does (`pipeline.candidate_bucket`), plus the shadow points
-                 (`gpd_shadow` from the camera; none for full clouds: the pipeline's rule for
+  images         GPD's 15-channel images (`gpd_images.hand_images`) of the valid candidates,
+                 padded as the detector does (`buckets.pad_indices`), plus the shadow points
+                 (`gpd_shadow` from the camera; none for full clouds: the detector's rule for
                  all-round clouds). GPD: its descriptor extraction.
   classification `gpd_net.gpd_score` (the LeNet; shipped dense weights, GPD's convolutions).
   total          ours: the four stages; GPD: normals + its detect_grasps total.
@@ -33,12 +33,15 @@ its runs with the same cloud, samples and threads. Target: ours >= 5x faster per
 shared CPU each stage first waits (up to --max-wait-s) until other jobs use at most --max-busy
 of the CPUs; the shares seen are printed under the table.
 
-Overlap ("same grasp"): a candidate of one set is found in the other when some candidate
-there has (1) its hand position within --pos-tol (1 cm) and (2) its approach within
---angle-tol (15 deg) and its closing axis within --angle-tol up to sign (a parallel gripper is
-symmetric; the hand axis then follows). Position = GPD's `position` column for GPD, the hand
-base: sample + R [bottom, center, 0], the palm face midway between the fingers at GPD's finger
-placement; for ours `candidates.gpd_hand_frames`, the same point (our pose's TCP is
+The clouds, the hand file, GPD's candidates and the overlap metric are
+`jaxgrasp.experiments.gpd_reference`'s; this script times and prints.
+
+Overlap ("same grasp", `gpd_reference.found`): a candidate of one set is found in the other when
+some candidate there has (1) its hand position within --pos-tol (1 cm) and (2) its approach
+within --angle-tol (15 deg) and its closing axis within --angle-tol up to sign (a parallel
+gripper is symmetric; the hand axis then follows). Position = GPD's `position` column for GPD,
+the hand base: sample + R [bottom, center, 0], the palm face midway between the fingers at GPD's
+finger placement; for ours `candidates.gpd_hand_frames`, the same point (our pose's TCP is
 position + tcp_depth * approach + offset * closing; our re-centring along the closing axis is
 left out, as GPD has none). GPD samples from the clock, so overlaps are statistical.
 Table 1: ours with --samples random samples against each GPD run; "TCPs" compares tool centre
@@ -68,93 +71,43 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import numpy as np
 from cpu_load import wait_for_quiet  # bench/cpu_load.py
-from scipy.spatial import cKDTree
 
-from jaxgrasp.grasp.candidates import (
-    CandidateConfig,
-    estimate_cloud_normals,
-    gpd_hand_frames,
-    grasp_candidates,
+from jaxgrasp.errors import InputError
+from jaxgrasp.experiments.gpd_reference import (
+    AXIS_TOL_DEG,
+    HAND_KEYS,
+    STAGES,
+    OverlapConfig,
+    camera_of,
+    find_runs,
+    gpd_time,
+    mean_skip_nan,
+    our_normals,
+    overlap_means,
+    overlap_one,
+    radius_normals,
+    read_hand,
+    read_runs,
+    reference_cloud,
+    reference_dir,
+    same_hand,
 )
-from jaxgrasp.grasp.gpd_image import gpd_shadow, hand_images
-from jaxgrasp.grasp.gpd_net import GPD_ROOT_ENV, gpd_score
+from jaxgrasp.grasp.buckets import MIN_BUCKET, pad_indices
+from jaxgrasp.grasp.candidates import CandidateConfig, grasp_candidates
+from jaxgrasp.grasp.gpd_images import gpd_shadow, hand_images
+from jaxgrasp.grasp.gpd_net import gpd_score
 from jaxgrasp.grasp.gripper import GPD_2F85_REFERENCE, ROBOTIQ_2F85, HandGeometry
-from jaxgrasp.grasp.pipeline import candidate_bucket, load_scorer
+from jaxgrasp.grasp.scorers import load_scorer
 
-VOXEL_M = 0.003  # GPD's voxel_size (GraspDetector default, reference runs)
-GPD_NORMALS_RADIUS_M = 0.03  # GPD's normals_radius (GraspDetector default)
-IMAGE_BATCH = 32  # grasp images per lax.map step, as the pipeline
-MIN_BUCKET = 16  # smallest padded image batch, as the pipeline
-STAGES = ("normals", "candidates", "images", "classification")
-GPD_KEYS = {"normals": "normals_s", "candidates": "candidate_generation_s",
-            "images": "images_s", "classification": "classification_s"}  # fmt: skip
+IMAGE_BATCH = 32  # grasp images per lax.map step, as the detector
 TARGET_SPEEDUP, TARGET_FOUND = 5.0, 0.80  # issue brief
-AXIS_TOL_DEG = 2.0  # curvature axes this close (up to sign) count as the same axis
-HAND_KEYS = ("finger_width", "hand_outer_diameter", "hand_depth", "hand_height", "init_bite")
 
 
-# ------------------------------------------------------------------------------ GPD's data
-
-
-def reference_dir() -> Path:
-    root = os.environ.get(GPD_ROOT_ENV)
-    ref = Path(root or "") / "reference_runs"
-    if not root or not (ref / "results.json").is_file():
-        sys.exit(f"vs_gpd: set {GPD_ROOT_ENV} to GPD's folder holding reference_runs/results.json")
-    return ref
-
-
-def read_pcd(path: Path) -> np.ndarray:
-    """x y z of an ASCII .pcd file, (N, 3) float32."""
-    lines = path.read_text().splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith("DATA ascii")) + 1
-    return np.loadtxt(lines[start:], dtype=np.float32, usecols=(0, 1, 2), ndmin=2)
-
-
-def gpd_voxelize(points: np.ndarray) -> np.ndarray:
-    """GPD's Cloud::voxelizeCloud in float32: cell corners min + 3 mm * floor((p - min) / 3 mm),
-    each cell once (first-seen order)."""
-    lo, cell = points.min(axis=0), np.float32(VOXEL_M)
-    snapped = (lo + cell * np.floor((points - lo) / cell)).astype(np.float32)
-    _, first = np.unique(snapped, axis=0, return_index=True)
-    return snapped[np.sort(first)]
-
-
-def read_hand(path: Path) -> HandGeometry:
-    """The HandGeometry of a GPD hand_geometry .cfg (max_aperture: GPD's default 0.085)."""
-    cfg = {}
-    for line in path.read_text().splitlines():
-        key, eq, value = line.split("#")[0].partition("=")
-        if eq:
-            cfg[key.strip()] = float(value)
-    return HandGeometry(**{k: cfg[k] for k in HAND_KEYS})
-
-
-def gpd_candidates(ref: Path, run: dict):
-    """GPD's candidates of a run: positions (n, 3), rotations (n, 3, 3) [approach, binormal,
-    axis] and samples (n, 3)."""
-    z = np.load(ref / run["all_grasps"])
-    g, cols = z["grasps"], [str(c) for c in z["columns"]]
-    col = lambda *names: g[:, [cols.index(n) for n in names]]
-    rot = np.stack([col("ax", "ay", "az"), col("bx", "by", "bz"), col("hx", "hy", "hz")], -1)
-    return col("px", "py", "pz"), rot, col("sx", "sy", "sz")
-
-
-def find_runs(runs, obj, cloud, samples, threads=None):
-    return [r for r in runs if r["object"] == obj and r["cloud"] == cloud
-            and r["num_samples"] == samples and threads in (None, r["num_threads"])]  # fmt: skip
-
-
-def camera_of(run: dict) -> np.ndarray:
-    return np.array(run["cfg_overrides"]["camera_position"].split(), np.float32)
-
-
-# ------------------------------------------------------------------------------------ ours
+# ---------------------------------------------------------------------------------- timing
 
 
 def timed(fn, repeats: int, budget_s: float):
@@ -173,22 +126,16 @@ def timed(fn, repeats: int, budget_s: float):
     return (max(first - run, 0.0), run), out
 
 
-def our_normals(points, camera, full: bool, k: int):
-    """Normals facing GPD's camera; on full clouds reversed as GPD's centered_at_origin does."""
-    n = estimate_cloud_normals(points, None, camera, k=k)
-    return -n if full else n
-
-
-def radius_normals(points, camera, full: bool, radius: float = GPD_NORMALS_RADIUS_M):
-    """GPD's normals (PCL NormalEstimation: PCA over a radius, facing the camera) by our
-    `estimate_cloud_normals(radius=...)`; on full clouds reversed as GPD's centered_at_origin."""
-    n = estimate_cloud_normals(points, None, camera, radius=radius)
-    return -n if full else n
-
-
-def _padded(idx: np.ndarray) -> np.ndarray:
-    size = candidate_bucket(len(idx))
-    return np.concatenate([idx, np.full(size - len(idx), idx[0])]).astype(np.int32)
+def _images(points, normals, camera, full, hands):
+    """GPD's images of the hands, with the shadow from the camera (none for full clouds) padded
+    by MIN_BUCKET masked points, as the detector pads it."""
+    shadow = (np.zeros((0, 3), np.float32) if full
+              else gpd_shadow(points, camera[None], seed=0).astype(np.float32))  # fmt: skip
+    shadow = np.concatenate([shadow, np.zeros((MIN_BUCKET, 3), np.float32)])
+    shadow_mask = np.arange(len(shadow)) < len(shadow) - MIN_BUCKET
+    mask = np.ones(len(points), bool)
+    return hand_images(points, normals, mask, shadow, shadow_mask, *hands,
+                       batch_size=IMAGE_BATCH)  # fmt: skip
 
 
 def time_stages(points, camera, full, samples, key, model, args) -> dict:
@@ -213,121 +160,21 @@ def time_stages(points, camera, full, samples, key, model, args) -> dict:
     if len(valid) == 0:
         out["images"] = out["classification"] = (0.0, 0.0)
         return {**out, "busy": busy}
-    idx = _padded(valid)
+    idx = pad_indices(valid)[0]  # as the detector pads them
     hands = (cands.rotations[idx], cands.samples[idx], cands.bottoms[idx], cands.centers[idx])
-    mask = np.ones(len(points), bool)
-
-    def images():
-        shadow = (np.zeros((0, 3), np.float32) if full
-                  else gpd_shadow(points, camera[None], seed=0).astype(np.float32))  # fmt: skip
-        shadow = np.concatenate([shadow, np.zeros((MIN_BUCKET, 3), np.float32)])
-        shadow_mask = np.arange(len(shadow)) < len(shadow) - MIN_BUCKET
-        return hand_images(points, normals, mask, shadow, shadow_mask, *hands,
-                           batch_size=IMAGE_BATCH)  # fmt: skip
-
-    out["images"], imgs = t(images)
+    out["images"], imgs = t(lambda: _images(points, normals, camera, full, hands))
     out["classification"] = t(lambda: gpd_score(model, imgs))[0]
     out["num_images"] = int(len(idx))
     return {**out, "busy": busy}
 
 
-class Ours(NamedTuple):
-    """Our valid candidates: GPD positions (n, 3), rotations (n, 3, 3), our TCPs (n, 3), their
-    sample slots (n,), and the hand axis (minus the curvature axis) of every slot (S, 3)."""
-
-    pos: np.ndarray
-    rot: np.ndarray
-    tcp: np.ndarray
-    slot: np.ndarray
-    axes: np.ndarray
-
-
-def our_candidates(points, normals, key, geom, samples=None, sample_idx=None) -> Ours:
-    """`samples` random samples, or the points `sample_idx`."""
-    n = samples if sample_idx is None else len(sample_idx)
-    config = CandidateConfig(num_samples=n, filter_antipodal=False)
-    c = grasp_candidates(points, normals, key=key, sample_idx=sample_idx, config=config, geom=geom)
-    v = np.asarray(c.valid)
-    pos, rot = (np.asarray(a) for a in gpd_hand_frames(c))
-    slot = np.repeat(np.arange(n), config.num_orientations)
-    return Ours(pos[v], rot[v], np.asarray(c.poses)[v][:, :3, 3], slot[v],
-                rot[:: config.num_orientations, :, 2])  # fmt: skip
-
-
-# --------------------------------------------------------------------------------- overlap
-
-
-def found(pos_a, rot_a, pos_b, rot_b, pos_tol: float, angle_tol: float) -> np.ndarray:
-    """(A,) bool: which candidates of a have a match in b ("same grasp", module docstring)."""
-    hit = np.zeros(len(pos_a), bool)
-    if len(pos_a) == 0 or len(pos_b) == 0:
-        return hit
-    c = np.cos(np.radians(angle_tol))
-    for i, near in enumerate(cKDTree(pos_b).query_ball_point(pos_a, pos_tol)):
-        if near:
-            r = rot_b[near]
-            same = (r[:, :, 0] @ rot_a[i][:, 0] >= c) & (np.abs(r[:, :, 1] @ rot_a[i][:, 1]) >= c)
-            hit[i] = same.any()
-    return hit
-
-
-def _share(mask: np.ndarray) -> float:
-    return float(mask.mean()) if len(mask) else float("nan")
-
-
-def _on_gpd_samples(g, points, n, key, args, share) -> dict:
-    """Ours from the sample points of GPD's candidates g: overlap, and how each GPD candidate
-    fares against our hands of its own sample, by our local frame's curvature axis (GPD's hand
-    axis is minus that axis): close to GPD's (up to sign), then of the same sign or flipped."""
-    dist, at = cKDTree(points).query(g[2])
-    samples, slot = np.unique(at, return_inverse=True)
-    mine = our_candidates(points, n, key, args.geom, sample_idx=samples.astype(np.int32))
-    own = np.zeros(len(slot), bool)  # found among the hands of the same sample
-    for i in range(len(samples)):
-        a, b = slot == i, mine.slot == i
-        own[a] = found(g[0][a], g[1][a], mine.pos[b], mine.rot[b], args.pos_tol, args.angle_tol)
-    cos = np.sum(mine.axes[slot] * g[1][:, :, 2], axis=1)
-    near = np.abs(cos) >= np.cos(np.radians(AXIS_TOL_DEG))
-    return {
-        "same_gpd_in_ours": share(g[:2], mine[:2]),
-        "same_ours_in_gpd": share(mine[:2], g[:2]),
-        "own_sample": _share(own),
-        "axis_close": _share(near),
-        "axis_same_sign": _share(cos[near] > 0),
-        "found_same_sign": _share(own[near & (cos > 0)]),
-        "found_flipped": _share(own[near & (cos < 0)]),
-        "sample_gap_m": float(dist.max()),
-    }
-
-
-def overlap_one(ref, runs, obj, cloud, samples, points, camera, args) -> dict:
-    """Overlap shares of one cloud and sample count, for our normals (and GPD's 3 cm ones)."""
-    full = cloud == "full"
-    share = lambda a, b: _share(found(*a, *b, args.pos_tol, args.angle_tol))
-    gpd = [gpd_candidates(ref, r) for r in find_runs(runs, obj, cloud, samples)]
-    key = jax.random.key(args.seed)
-    out = {"gpd_vs_gpd": share(gpd[0][:2], gpd[-1][:2]),
-           "gpd_vs_gpd_back": share(gpd[-1][:2], gpd[0][:2])}  # fmt: skip
-    normals = {"ours": our_normals(points, camera, full, args.normals_k)}
-    if args.reference_normals:
-        normals["3 cm"] = radius_normals(points, camera, full)
-    for name, n in normals.items():
-        mine = our_candidates(points, n, key, args.geom, samples=samples)
-        dense = our_candidates(points, n, key, args.geom, sample_idx=np.arange(len(points)))
-        tcp = lambda g: (g[0] + args.geom.tcp_depth * g[1][:, :, 0], g[1])  # GPD's TCP
-        out[name] = {
-            "gpd_in_ours": statistics.mean(share(g[:2], mine[:2]) for g in gpd),
-            "ours_in_gpd": statistics.mean(share(mine[:2], g[:2]) for g in gpd),
-            "gpd_in_ours_tcp": statistics.mean(share(tcp(g), (mine.tcp, mine.rot)) for g in gpd),
-            "dense_gpd_in_ours": share(gpd[0][:2], dense[:2]),
-            "num_ours": len(mine[0]),
-            "num_gpd": statistics.mean(len(g[0]) for g in gpd),
-            **_on_gpd_samples(gpd[0], points, n, key, args, share),
-        }
-    return out
-
-
 # ---------------------------------------------------------------------- worker and tables
+
+
+def overlap_config(args) -> OverlapConfig:
+    return OverlapConfig(geom=args.geom, pos_tol=args.pos_tol, angle_tol=args.angle_tol,
+                         normals_k=args.normals_k, reference_normals=args.reference_normals,
+                         seed=args.seed)  # fmt: skip
 
 
 def worker(args) -> dict:
@@ -335,13 +182,13 @@ def worker(args) -> dict:
     cpus = sorted(os.sched_getaffinity(0))[: args.threads]
     os.sched_setaffinity(0, cpus)  # before JAX creates its CPU client and thread pools
     ref = reference_dir()
-    runs = json.loads((ref / "results.json").read_text())["runs"]
+    runs = read_runs(ref)
     model = load_scorer("gpd")
     rows = []
     for obj in args.objects:
         for cloud in args.clouds:
             run = find_runs(runs, obj, cloud, args.samples[0])[0]
-            points = gpd_voxelize(read_pcd(ref / run["pcd"]))
+            points = reference_cloud(ref, run)
             camera = camera_of(run)
             for samples in args.samples:
                 key = jax.random.key(args.seed)
@@ -352,23 +199,11 @@ def worker(args) -> dict:
                                                 model, args)  # fmt: skip
                 if args.overlap:
                     row["overlap"] = overlap_one(ref, runs, obj, cloud, samples, points, camera,
-                                                 args)  # fmt: skip
+                                                 overlap_config(args))  # fmt: skip
                 rows.append(row)
                 print(f"  {obj} {cloud} {samples} samples, {args.threads} thread(s) done",
                       file=sys.stderr, flush=True)  # fmt: skip
     return {"threads": args.threads, "rows": rows, "device": jax.devices()[0].device_kind}
-
-
-def _mean(xs) -> float:
-    xs = [x for x in xs if x == x]  # drop NaN (no candidates)
-    return statistics.mean(xs) if xs else float("nan")
-
-
-def gpd_time(runs, objects, cloud, samples, threads, stage) -> float:
-    sel = [r for o in objects for r in find_runs(runs, o, cloud, samples, threads)]
-    t = lambda r: (r["gpd_timings_s"]["normals_s"] + r["gpd_timings_s"]["detect_total_s"]
-                   if stage == "total" else r["gpd_timings_s"][GPD_KEYS[stage]])  # fmt: skip
-    return _mean([t(r) for r in sel])
 
 
 def _stage_s(stages: dict, stage: str, i: int) -> float:
@@ -387,8 +222,8 @@ def print_timing(results, runs, args) -> None:
                 rows = [r["stages"] for r in res["rows"]
                         if r["cloud"] == cloud and r["samples"] == samples]  # fmt: skip
                 for stage in (*STAGES, "total"):
-                    run = _mean([_stage_s(s, stage, 1) for s in rows])
-                    comp = _mean([_stage_s(s, stage, 0) for s in rows])
+                    run = mean_skip_nan([_stage_s(s, stage, 1) for s in rows])
+                    comp = mean_skip_nan([_stage_s(s, stage, 0) for s in rows])
                     ref = gpd_time(runs, args.objects, cloud, samples, res["threads"], stage)
                     ratio = ref / run if run > 0 else float("nan")
                     name = f"**{stage}**" if stage == "total" else stage
@@ -412,22 +247,11 @@ def _pct(x: float) -> str:
     return "-" if x != x else f"{100 * x:.0f} %"
 
 
-def _overlap_means(rows, clouds, samples_list):
-    """(cloud, samples, normals, {key: mean over objects}, (GPD t1 vs t2, t2 vs t1))."""
-    for cloud in clouds:
-        for samples in samples_list:
-            sel = [r["overlap"] for r in rows if r["cloud"] == cloud and r["samples"] == samples]
-            gg = _mean([o["gpd_vs_gpd"] for o in sel]), _mean([o["gpd_vs_gpd_back"] for o in sel])
-            for name in [k for k in ("ours", "3 cm") if k in sel[0]]:
-                keys = sel[0][name]
-                yield cloud, samples, name, {k: _mean([o[name][k] for o in sel]) for k in keys}, gg
-
-
 def print_overlap(results, args) -> None:
     rows = next((r["rows"] for r in results if "overlap" in r["rows"][0]), None)
     if rows is None:
         return
-    means = list(_overlap_means(rows, args.clouds, args.samples))
+    means = list(overlap_means(rows, args.clouds, args.samples))
     print(f"\nCandidate overlap, mean over objects. Found = some candidate of the other set "
           f"within {args.pos_tol * 100:g} cm (hand base) and {args.angle_tol:g} deg (approach, "
           f"and closing axis up to sign). Target: >= {TARGET_FOUND:.0%} of GPD's found."
@@ -473,7 +297,7 @@ def print_hand(ref: Path) -> HandGeometry:
     for k in (*HAND_KEYS, "max_aperture"):
         print(f"| {k} | {getattr(hand, k):g} | {getattr(GPD_2F85_REFERENCE, k):g} "
               f"| {getattr(ROBOTIQ_2F85, k):.4g} |")  # fmt: skip
-    same = all(getattr(hand, k) == getattr(GPD_2F85_REFERENCE, k) for k in HAND_KEYS)
+    same = same_hand(hand, GPD_2F85_REFERENCE)
     used = (
         "GPD_2F85_REFERENCE matches the cfg and is used; ROBOTIQ_2F85 (the real 2F-85's "
         "fingers) does not."
@@ -529,8 +353,12 @@ def main() -> None:
         w.geom = HandGeometry(**w.geom)
         print(json.dumps(worker(w)))
         return
-    ref = reference_dir()
-    runs = json.loads((ref / "results.json").read_text())["runs"]
+    try:
+        ref = reference_dir()
+    except InputError as e:
+        print(f"vs_gpd: {e}", file=sys.stderr)
+        sys.exit(2)
+    runs = read_runs(ref)
     args.objects = args.objects or sorted({r["object"] for r in runs})
     load = os.getloadavg()
     print(f"Ours vs GPD's own runs; {_cpu_model()}, {os.cpu_count()} CPUs, JAX {jax.__version__}, "

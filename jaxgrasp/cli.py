@@ -67,7 +67,7 @@ def _cmd_data_download(args: argparse.Namespace) -> int:
 def _cmd_complete(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from jaxgrasp.completion_io import complete_files
+    from jaxgrasp.perception import complete_files
 
     if (args.out is None) == (args.out_dir is None):
         raise InputError("give exactly one of --out FILE (one input) or --out-dir DIR")
@@ -88,31 +88,57 @@ def _cmd_complete(args: argparse.Namespace) -> int:
     return 0
 
 
+def _grasps_of_input(args: argparse.Namespace, config, scorer_model):
+    """The GraspResult of `jaxgrasp grasp`'s input: a completion file's points and std, or a
+    raw cloud as it is or completed first (--complete)."""
+    from jaxgrasp.completion_io import is_completion_file, read_grasp_input
+    from jaxgrasp.grasp.candidates import MIN_POINTS
+    from jaxgrasp.grasp.detect import detect_grasps
+
+    if not args.complete:
+        points, std, _ = read_grasp_input(args.input, min_points=MIN_POINTS)
+        if args.uncertainty and std is None:
+            raise InputError(
+                f"{args.input}: --uncertainty needs per-point std: pass a completion .npz "
+                "(jaxgrasp complete) or add --complete"
+            )
+        return detect_grasps(points, std, config, key=args.seed, scorer_model=scorer_model)
+    from jaxgrasp.data.cloud_io import read_cloud
+    from jaxgrasp.models.inference import MIN_POINTS as MIN_PARTIAL
+    from jaxgrasp.perception import PerceiveConfig, load_completion, perceive
+
+    if is_completion_file(args.input):
+        raise InputError(f"{args.input}: already a completion file (points + std); "
+                         "drop --complete")  # fmt: skip
+    perception = PerceiveConfig(detect=config, num_samples=args.num_samples)
+    cloud = read_cloud(args.input, min_points=MIN_PARTIAL)
+    model, _, message = load_completion(args.checkpoint)
+    if model is None:
+        raise InputError(message)
+    return perceive(cloud, model, args.seed, perception, up=args.up,
+                    scorer_model=scorer_model).grasps  # fmt: skip
+
+
 def _cmd_grasp(args: argparse.Namespace) -> int:
     import json
 
     from jaxgrasp.grasp import grasp_json as gj
     from jaxgrasp.grasp.candidates import CandidateConfig
-    from jaxgrasp.grasp.pipeline import detect_grasps, load_scorer
+    from jaxgrasp.grasp.detect import DetectConfig
+    from jaxgrasp.grasp.scorers import load_scorer
 
     if args.top < 1:
         raise InputError(f"--top must be at least 1, got {args.top}")
     if args.candidate_samples < 1:
         raise InputError(f"--candidate-samples must be at least 1, got {args.candidate_samples}")
-    model = load_scorer(args.scorer, args.scorer_weights)  # before any work: weights exist
     if args.up is not None and not args.complete:
         raise InputError("--up goes with --complete (it orients the cloud for the network)")
-    points, std = gj.read_grasp_input(args.input, args.complete, args.checkpoint, args.seed,
-                                      args.num_samples, args.up)  # fmt: skip
-    if args.uncertainty and std is None:
-        raise InputError(
-            f"{args.input}: --uncertainty needs per-point std: pass a completion .npz "
-            "(jaxgrasp complete) or add --complete"
-        )
-    config = CandidateConfig(num_samples=args.candidate_samples)
-    result = detect_grasps(points, std, scorer=args.scorer, num=args.num, w_u=args.w_u,
-                           uncertainty=args.uncertainty, seed=args.seed, scorer_weights=model,
-                           candidate_config=config, support_plane=args.support_plane)  # fmt: skip
+    config = DetectConfig(scorer=args.scorer, num=args.num, w_u=args.w_u,
+                          uncertainty=args.uncertainty,
+                          candidates=CandidateConfig(num_samples=args.candidate_samples),
+                          support_plane=args.support_plane)  # fmt: skip
+    model = load_scorer(args.scorer, args.scorer_weights)  # before any work: weights exist
+    result = _grasps_of_input(args, config, model)
     if args.out is not None:
         gj.write_grasp_json(args.out, result)
     print(json.dumps(gj.to_json(result)) if args.json else gj.format_table(result, args.top))
@@ -126,7 +152,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     from jaxgrasp.atomic import write_json
     from jaxgrasp.sim.report import format_table, to_json
-    from jaxgrasp.sim.trials import run_trials
+    from jaxgrasp.sim.trial_loop import run_trials
 
     if args.trials < 1:
         raise InputError(f"--trials must be at least 1, got {args.trials}")
@@ -144,9 +170,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    from jaxgrasp.grasp.pipeline import load_scorer
+    from jaxgrasp.data.scene import TABLE_PLANE
+    from jaxgrasp.grasp.scorers import load_scorer
+    from jaxgrasp.perception import object_completion
     from jaxgrasp.viz.viewer import import_viser, serve
-    from jaxgrasp.viz.viewer_data import object_completion
 
     import_viser()  # before any work: the optional extra is installed
     if (args.result is None) == (args.object is None):
@@ -164,7 +191,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
               file=sys.stderr)  # fmt: skip
         completion = object_completion(args.object, args.seed, args.passes, args.checkpoint)
         # jaxgrasp.data's world frame: the table top is z = 0
-        plane, title = args.support_plane or (0.0, 0.0, 1.0, 0.0), args.object
+        plane, title = args.support_plane or TABLE_PLANE, args.object
     else:
         completion, plane, title = args.result, args.support_plane, None
     handle = serve(completion, args.grasps, top=args.top, scorer=args.scorer,
@@ -176,6 +203,10 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+SCORER_HELP = (
+    "grasp scorer (jaxgrasp.grasp.scorers): antipodal (no weights, the default), gpd or "
+    "pointnet (the shipped weights unless --scorer-weights)"
+)
 UP_HELP = (
     "the up direction in the cloud's frame (default 0 0 1: z up); a camera-frame cloud: "
     "the third row of T_world_cam's rotation"
@@ -194,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="jaxgrasp_demo", help="folder for figures and results")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
-    demo.add_argument("--scorer", default="antipodal", choices=("antipodal", "gpd", "pointnet"))
+    demo.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
     demo.set_defaults(func=_cmd_demo)
 
     comp = sub.add_parser("complete", help="complete partial clouds with MC dropout uncertainty")
@@ -215,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     gr = sub.add_parser("grasp", help="grasps of a cloud, rescored by its uncertainty")
     gr.add_argument("input", help="completion .npz (points + std), or a .ply/.pcd/.npy/.npz cloud")
     gr.add_argument("--uncertainty", action="store_true", help="rescore by the std (Algorithm 1)")
-    gr.add_argument("--scorer", default="antipodal", choices=("antipodal", "gpd", "pointnet"))
+    gr.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
     gr.add_argument("--num", type=int, default=15, help="grasps kept and rescored (paper: 15)")
     gr.add_argument("--top", type=int, default=5, help="grasps shown in the table")
     gr.add_argument("--w-u", type=float, default=None, help="W_u (default: 1e5 gpd, 0.1 else)")
@@ -239,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--object", default="box", help="built-in, procedural or YCB object name")
     sim.add_argument("--trials", type=int, default=1, help="trials (random placements)")
     sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--scorer", default="antipodal", choices=("antipodal", "gpd", "pointnet"))
+    sim.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
     sim.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     sim.add_argument(
         "--impl",
@@ -263,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "this object and its MC completion")  # fmt: skip
     view.add_argument("--grasps", default=None, help="grasp JSON (jaxgrasp grasp --json) of "
                       "RESULT; default: candidates found on RESULT by --scorer")  # fmt: skip
-    view.add_argument("--scorer", default="antipodal", choices=("antipodal", "gpd", "pointnet"))
+    view.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
     view.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     view.add_argument("--candidates", type=int, default=50,
                       help="candidate grasps re-ranked live by the W_u slider")  # fmt: skip

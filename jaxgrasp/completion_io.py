@@ -1,4 +1,6 @@
-"""Completion files (.npz, the DESIGN.md "Completion file" format) and completing files."""
+"""Completion files (.npz, the "Completion file" of docs/contracts.md): their arrays, reading
+them, and reading the input of `jaxgrasp grasp` (a completion file or a raw cloud). Making
+them from cloud files is `perception.complete_files`."""
 
 from __future__ import annotations
 
@@ -9,11 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgrasp.atomic import write_npz
 from jaxgrasp.errors import InputError
-
-# The paper's number of MC dropout passes (T = 60).
-DEFAULT_NUM_SAMPLES = 60
 
 
 def completion_arrays(
@@ -38,41 +36,6 @@ def completion_arrays(
     return out
 
 
-def complete_files(
-    inputs: list[str | os.PathLike],
-    outputs: list[Path],
-    checkpoint: str | os.PathLike | None = None,
-    seed: int = 0,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
-    save_samples: bool = False,
-    std_kind: str = "point",
-    up=None,
-) -> list[Path]:
-    """Complete each input cloud file into its output .npz, with one loaded model.
-
-    up: the up direction in the clouds' frame (see `models.complete`); None: z up.
-    All inputs are read and checked before any work, so a bad file writes nothing.
-    """
-    import jax
-
-    from jaxgrasp.data.cloud_io import read_cloud
-    from jaxgrasp.models import complete, default_checkpoint_dir, load_checkpoint
-
-    if len(inputs) != len(outputs):
-        raise InputError("one output per input is needed")
-    clouds = [read_cloud(p, min_points=64) for p in inputs]
-    path = Path(checkpoint) if checkpoint else default_checkpoint_dir()
-    model, _, info = load_checkpoint(path)
-    written = []
-    for cloud, out in zip(clouds, outputs, strict=True):
-        result = complete(model, cloud, jax.random.key(seed), num_samples=num_samples,
-                          dropout=num_samples > 1, return_samples=save_samples,
-                          std_kind=std_kind, up=up)  # fmt: skip
-        arrays = completion_arrays(result, seed, num_samples, info, std_kind)
-        written.append(write_npz(out, **arrays))
-    return written
-
-
 def load_completion(path: str | os.PathLike) -> dict:
     """The arrays of a completion file; InputError for a missing or malformed one."""
     path = Path(path)
@@ -87,3 +50,37 @@ def load_completion(path: str | os.PathLike) -> dict:
     if missing:
         raise InputError(f"{path}: not a completion file, missing {sorted(missing)}")
     return data
+
+
+_COMPLETION_KEYS = {"points", "std", "is_input"}
+
+
+def is_completion_file(path: str | os.PathLike) -> bool:
+    """Whether `path` is an .npz holding a completion's points, std and is_input."""
+    path = Path(path)
+    if path.suffix.lower() != ".npz" or not path.is_file():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return _COMPLETION_KEYS <= set(z.files)
+    except Exception:  # unreadable: read_cloud reports it with the reason
+        return False
+
+
+def read_grasp_input(path: str | os.PathLike, min_points: int = 2):
+    """(points (N, 3), std (N,) or None, is_completion) of the input of `jaxgrasp grasp`, in
+    meters and the file's frame: a completion .npz gives its MC mean points and per-point
+    std; a raw cloud (.ply, .pcd, .npy, .npz) its points and std None (unknown). InputError
+    for a missing or malformed file, or fewer than `min_points` points."""
+    from jaxgrasp.data.cloud_io import read_cloud
+    from jaxgrasp.validate import check_cloud
+
+    path = Path(path)
+    if not is_completion_file(path):
+        return read_cloud(path, min_points=min_points), None, False
+    data = load_completion(path)
+    points = check_cloud(data["points"], f"{path}: points", min_points=min_points)
+    std = np.asarray(data["std"], np.float32)
+    if std.shape != (len(points),):
+        raise InputError(f"{path}: std has shape {std.shape}, expected ({len(points)},)")
+    return points, std, True

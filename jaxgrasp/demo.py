@@ -3,8 +3,9 @@
 Stages: object -> table scene -> wrist depth camera -> partial cloud (table removed, object
 segmented) -> Monte Carlo dropout completion with the shipped checkpoint (T = 60 passes in
 one call) -> how far partial and completion are from the true shape (Chamfer, F-score) and
-where the network is unsure. Writes `completion.npz` (the DESIGN.md completion file),
-`partial_view.png` and `uncertainty.png`.
+where the network is unsure -> grasps rescored by the std (`jaxgrasp.perception.perceive`).
+Writes `completion.npz` (the completion file of docs/contracts.md), `grasps.json`, and the
+figures `partial_view.png`, `uncertainty.png` and `grasps.png`.
 """
 
 from __future__ import annotations
@@ -36,25 +37,6 @@ class _Timer:
         return out
 
 
-def _load(checkpoint):
-    """(model, info) of the given or the shipped checkpoint; None when none is shipped."""
-    from jaxgrasp.models import default_checkpoint_dir, load_checkpoint
-
-    if checkpoint is None:
-        shipped = default_checkpoint_dir(must_exist=False)
-        if not (shipped / "config.json").is_file():
-            return None
-        checkpoint = shipped
-    model, _, info = load_checkpoint(Path(checkpoint))
-    return model, info
-
-
-def _complete(model, partial: np.ndarray, seed: int):
-    from jaxgrasp.models import complete
-
-    return jax.block_until_ready(complete(model, partial, jax.random.key(seed), num_samples=60))
-
-
 def run_demo(
     object_name: str = "mug",
     out_dir: str | os.PathLike = "jaxgrasp_demo",
@@ -64,9 +46,12 @@ def run_demo(
 ) -> dict:
     """Run the pipeline on one object; print and return its figures."""
     from jaxgrasp.atomic import write_json
+    from jaxgrasp.data.scene import TABLE_PLANE
     from jaxgrasp.data.shards import object_view
+    from jaxgrasp.grasp.detect import DetectConfig
     from jaxgrasp.grasp.grasp_json import format_table, to_json
     from jaxgrasp.models.metrics import cloud_metrics
+    from jaxgrasp.perception import PerceiveConfig, load_completion, perceive
     from jaxgrasp.viz.clouds import plot_partial_view
     from jaxgrasp.viz.grasps import plot_grasps
 
@@ -88,23 +73,25 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     plot_partial_view(partial, gt, cam, out / "partial_view.png", title=object_name)
     written = [out / "partial_view.png"]
-    loaded = timer("load checkpoint", _load, checkpoint)
-    cloud, std = partial, None
-    if loaded is None:
-        print(
-            "no completion checkpoint is shipped with this version: completion skipped, "
-            "grasps are found on the partial view (pass --checkpoint DIR, e.g. one trained "
-            "with train/train_completion.py)"
-        )
-    else:
-        stage, (cloud, std) = _completion_stage(
-            loaded, partial, gt, cam, seed, out, timer, object_name
-        )
-        figures.update(stage)
+    model, info, message = timer("load checkpoint", load_completion, checkpoint)
+    config = PerceiveConfig(detect=DetectConfig(scorer=scorer, support_plane=TABLE_PLANE))
+    if model is None:
+        print(f"{message}; e.g. one trained with train/train_completion.py")
+    # the camera orients the normals and GPD's shadow of an uncompleted cloud
+    cam_or_none = cam if model is None else None
+    run = lambda: perceive(partial, model, seed, config, camera_position=cam_or_none)
+    timer("perception, first call (compiles)", run)
+    seen = run()
+    for stage, seconds in seen.seconds.items():
+        timer.times[f"{stage}, compiled"] = seconds
+    if model is not None:
+        figures.update(_completion_figures(seen, gt, cam, seed, config.num_samples, out,
+                                           object_name, info))
         written += [out / "completion.npz", out / "uncertainty.png"]
-    grasps = _grasp_stage(cloud, std, None if std is not None else cam, scorer, seed, timer)
+    grasps = seen.grasps
     write_json(out / "grasps.json", to_json(grasps))
-    plot_grasps(cloud, std, grasps, out / "grasps.png", title=f"{object_name}: top-5 grasps")
+    plot_grasps(seen.points, seen.std, grasps, out / "grasps.png",
+                title=f"{object_name}: top-5 grasps")  # fmt: skip
     written += [out / "grasps.json", out / "grasps.png"]
     _print_table(figures, timer.times)
     print(format_table(grasps, 5))
@@ -112,31 +99,17 @@ def run_demo(
     return figures
 
 
-def _grasp_stage(cloud, std, camera_position, scorer: str, seed: int, timer):
-    from jaxgrasp.grasp.pipeline import detect_grasps
-
-    def run():
-        # the demo's frame is jaxgrasp.data's world frame: the table top is z = 0
-        return detect_grasps(cloud, std, scorer=scorer, seed=seed, camera_position=camera_position,
-                             support_plane=(0.0, 0.0, 1.0, 0.0))  # fmt: skip
-
-    timer("grasps: candidates + scoring + Algorithm 1, first call", run)
-    return timer("grasps: candidates + scoring + Algorithm 1, compiled", run)
-
-
-def _completion_stage(loaded, partial, gt, cam, seed, out: Path, timer, name: str) -> dict:
+def _completion_figures(seen, gt, cam, seed, passes, out: Path, name: str, info: dict) -> dict:
     from jaxgrasp.completion_io import completion_arrays
     from jaxgrasp.models.metrics import cloud_metrics, far_side_ratio
     from jaxgrasp.viz.clouds import plot_uncertainty
 
-    model, info = loaded
-    result = timer("MC completion, T=60, first call", _complete, model, partial, seed)
-    timer("MC completion, T=60, compiled", _complete, model, partial, seed)
-    points, std = np.asarray(result.points), np.asarray(result.std)
-    is_input = np.asarray(result.is_input)
+    points, std = seen.points, seen.std
+    is_input = np.asarray(seen.completion.is_input)
     near, far = far_side_ratio(points, std, is_input, cam)
     after = cloud_metrics(points, gt, FSCORE_THRESHOLD_M)
-    write_npz(out / "completion.npz", **completion_arrays(result, seed, 60, info))
+    write_npz(out / "completion.npz",
+              **completion_arrays(seen.completion, seed, passes, info))
     plot_uncertainty(points, std, is_input, cam, out / "uncertainty.png",
                      title=f"{name}: completion coloured by MC dropout std")  # fmt: skip
     return {
@@ -146,7 +119,7 @@ def _completion_stage(loaded, partial, gt, cam, seed, out: Path, timer, name: st
         "F-score@1cm, completion": after.fscore,
         "std [mm], camera side": near * 1e3,
         "std [mm], far side": far * 1e3,
-    }, (points, std)
+    }
 
 
 def _print_table(result: dict, times: dict[str, float]) -> None:

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from jaxgrasp.data.cloud_io import read_cloud
 from jaxgrasp.errors import InputError
+from jaxgrasp.experiments.gpd_reference import snap_to_voxels
 from jaxgrasp.grasp import candidates as C
 from jaxgrasp.grasp.antipodal import antipodal_quality, antipodal_quality_poses
 from jaxgrasp.grasp.candidates_filters import (
@@ -195,21 +197,14 @@ def test_hand_search_equals_gpd_loops(geom):
 # Against GPD's own program: given GPD's hand frames, the search finds GPD's hands.
 
 
-def _read_pcd(path):
-    lines = path.read_text().splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith("DATA")) + 1
-    return np.loadtxt(lines[start:], dtype=np.float32)
-
-
 @pytest.mark.parametrize("run", ["003_cracker_box_full", "025_mug_partial"])
 def test_hand_search_reproduces_gpd_reference_runs(gpd_root, run):
     obj, kind = run.rsplit("_", 1)
     ref = gpd_root / "reference_runs"
-    pts = _read_pcd(ref / "clouds" / f"{obj}{'_full' if kind == 'full' else ''}.pcd")
-    # GPD's voxelizeCloud snaps points to voxel corners min + 3 mm * floor((p - min) / 3 mm);
-    # its set comparator is not a strict weak order, so it keeps nearly all points.
-    lo = pts.min(axis=0)
-    cloud = (lo + np.float32(0.003) * np.floor((pts - lo) / np.float32(0.003))).astype(np.float32)
+    pts = read_cloud(ref / "clouds" / f"{obj}{'_full' if kind == 'full' else ''}.pcd")
+    # GPD's voxelizeCloud snaps points to voxel corners; its set comparator is not a strict
+    # weak order, so it keeps nearly all points: all are kept here.
+    cloud = snap_to_voxels(pts)
     g = np.load(ref / "grasps" / f"{obj}_{kind}_ns30_t1.npz")["grasps"]
     rot = np.stack([g[:, 4:7], g[:, 7:10], g[:, 10:13]], axis=-1).astype(np.float32)
     frames = rot @ ROT_BINORMAL.astype(np.float32)  # GPD's hand = frame @ ROT_BINORMAL @ Rz(0)

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.errors import InputError
+from jaxgrasp.validate import check_cloud
 
 
 def test_accepts_meters_and_returns_float32():

@@ -21,14 +21,8 @@ import pytest
 from flax import nnx
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.grasp.gpd_image import (
-    ORDERS,
-    ImageGeometry,
-    gpd_shadow,
-    grasp_image,
-    grasp_images,
-    volume_counts,
-)
+from jaxgrasp.grasp.gpd_image import ImageGeometry, grasp_image
+from jaxgrasp.grasp.gpd_images import gpd_shadow, grasp_images, volume_counts
 from jaxgrasp.grasp.gpd_net import (
     GPDLeNet,
     conv_filter,
@@ -40,6 +34,7 @@ from jaxgrasp.grasp.gpd_net import (
     read_gpd_params,
     save_dense_weights,
 )
+from jaxgrasp.grasp.gpd_pixels import ORDERS
 
 # Common padded sizes (scene 0 has 5280 points / 12122 shadow voxels, scene 1 4545 / 25112),
 # so every scene shares one compiled shape; the padding rows are masked out.
@@ -174,7 +169,7 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     np.testing.assert_array_equal(np.asarray(compact), batch)
     # Hands imaged in chunks of similar volume counts (the last one padded), point and
     # shadow channels apart, come back in their order with the same bits.
-    from jaxgrasp.grasp.gpd_image import hand_images
+    from jaxgrasp.grasp.gpd_images import hand_images
 
     for chunk in (1, 2, None):
         chunked = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk)

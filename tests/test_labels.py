@@ -10,8 +10,8 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.grasp import labels as L
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, frame_from_axes, make_pose
+from jaxgrasp.scorer_training import labels as L
 
 GEOM = ROBOTIQ_2F85
 # A 1 cm plate, faces at x = +-5 mm: thin enough for the open hand (85 mm) to close on it at

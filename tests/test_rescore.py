@@ -1,4 +1,5 @@
-"""Algorithm 1 (jaxgrasp.grasp.rescore) on hand-built clouds whose answers are known.
+"""Algorithm 1 (jaxgrasp.grasp.rescore) and its contact box on hand-built clouds whose
+answers are known.
 
 Boxes are built from a known rotation and half extents; references work in that frame with
 numpy, never through the module's own box frame. Shapes are kept to a few (G = 4, N = 512).
@@ -13,8 +14,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxgrasp.errors import InputError
+from jaxgrasp.grasp import contact_box as cb
 from jaxgrasp.grasp import rescore as rs
 from jaxgrasp.grasp import robust as rb
+from jaxgrasp.grasp import scorers
 
 N = 512
 # A 2F-85-like closing region: 85 mm opening (y), 20 mm finger depth (x), 10 mm pad half-height.
@@ -54,7 +57,7 @@ def scene():
 
 def test_box_frame_recovers_a_shuffled_rotated_box(scene):
     for cps, rot, c in zip(scene["cps"], scene["rots"], scene["centers"], strict=True):
-        center, axes, half = (np.asarray(x) for x in rs.box_frame(jnp.asarray(cps)))
+        center, axes, half = (np.asarray(x) for x in cb.box_frame(jnp.asarray(cps)))
         np.testing.assert_allclose(center, c, atol=1e-6)
         np.testing.assert_allclose(half, np.sort(HALF)[::-1], atol=1e-6)
         # axes are the box's own axes, longest first, up to sign
@@ -77,11 +80,11 @@ def test_crop_mask_rotated_box_faces(scene):
     expected = np.all(np.abs(local) <= HALF, axis=1)
     assert expected.sum() == 7 and (~expected).sum() == 6
     pts = local_to_world(local, c, rot)
-    got = np.asarray(rs.crop_mask(scene["cps"][0], pts))
+    got = np.asarray(cb.crop_mask(scene["cps"][0], pts))
     np.testing.assert_array_equal(got, expected)
     np.testing.assert_array_equal(got, np_inside(pts, c, rot, HALF))
     # a random cloud: the same as the numpy test in the box's frame
-    got = np.asarray(rs.crop_mask(scene["cps"][0], scene["points"]))
+    got = np.asarray(cb.crop_mask(scene["cps"][0], scene["points"]))
     ref = np_inside(scene["points"], c, rot, HALF)
     assert ref.sum() > 0
     np.testing.assert_array_equal(got, ref)
@@ -90,10 +93,10 @@ def test_crop_mask_rotated_box_faces(scene):
 def test_crop_masks_vmap_equals_single(scene):
     mask = np.zeros(N, bool)
     mask[::3] = True
-    many = np.asarray(rs.crop_masks(scene["cps"], scene["points"], mask))
+    many = np.asarray(cb.crop_masks(scene["cps"], scene["points"], mask))
     assert many.shape == (4, N)
     for g in range(4):
-        one = np.asarray(rs.crop_mask(scene["cps"][g], scene["points"], mask))
+        one = np.asarray(cb.crop_mask(scene["cps"][g], scene["points"], mask))
         np.testing.assert_array_equal(many[g], one)
         ref = np_inside(scene["points"], scene["centers"][g], scene["rots"][g], HALF) & mask
         np.testing.assert_array_equal(many[g], ref)
@@ -119,14 +122,14 @@ def two_grasp_cloud(rng, n_a=40, n_b=25, std_b=0.004):
 def test_zero_std_keeps_score_known_std_drops_exactly(reduction):
     cps, points, std, (n_a, n_b) = two_grasp_cloud(np.random.default_rng(2))
     scores = np.array([900.0, 800.0, 700.0, 600.0], np.float32)
-    res = rs.rescore(scores, cps, points, std, rs.W_U_GPD, reduction=reduction)
+    res = rs.rescore(scores, cps, points, std, scorers.W_U_GPD, reduction=reduction)
     s_prime = np.asarray(res.score_uncertainty)
     assert s_prime[0] == scores[0]  # exactly: every cropped point has std 0
     assert int(res.n_cropped[0]) == n_a and int(res.n_cropped[1]) == n_b
     std_b = std[n_a : n_a + n_b].astype(np.float64)
     penalty = std_b.sum() if reduction == "sum" else std_b.mean()
     np.testing.assert_allclose(res.std_sum[1], std_b.sum(), rtol=1e-6)
-    np.testing.assert_allclose(s_prime[1], scores[1] - rs.W_U_GPD * penalty, rtol=1e-6)
+    np.testing.assert_allclose(s_prime[1], scores[1] - scorers.W_U_GPD * penalty, rtol=1e-6)
     np.testing.assert_array_equal(res.score, scores)
 
 
@@ -135,7 +138,7 @@ def test_uncertainty_reorders_two_grasps():
     # B scores higher but sits on uncertain points: 25 points x ~4 mm = ~0.1 m of std, so
     # W_U_PROB takes ~0.01 off it, more than the gap of 0.005.
     scores = np.array([0.700, 0.705, 0.10, 0.05], np.float32)
-    res = rs.rescore(scores, cps, points, std, rs.W_U_PROB)
+    res = rs.rescore(scores, cps, points, std, scorers.W_U_PROB)
     np.testing.assert_array_equal(res.rank_before, [1, 0, 2, 3])
     np.testing.assert_array_equal(res.rank_after[:2], [0, 1])
     assert int(res.order_after[0]) == 0 and int(res.order_before[0]) == 1
@@ -207,7 +210,7 @@ def np_occupancy(points, center, rot, half, cells):
 
 def sum_height(points, contact_points):
     """A non-geometric per-cloud quality: the mean z of each grasp's cropped points."""
-    m = rs.crop_masks(contact_points, points)
+    m = cb.crop_masks(contact_points, points)
     return jnp.sum(jnp.where(m, points[None, :, 2], 0.0), axis=1) / jnp.maximum(m.sum(1), 1)
 
 
@@ -261,10 +264,10 @@ def test_robust_score_matches_numpy_loop(scene):
 
 
 def test_default_w_u():
-    assert rs.default_w_u("gpd") == 1e5
-    assert rs.default_w_u("pointnet") == 0.1 and rs.default_w_u("antipodal") == 0.1
+    assert scorers.default_w_u("gpd") == 1e5
+    assert scorers.default_w_u("pointnet") == 0.1 and scorers.default_w_u("antipodal") == 0.1
     with pytest.raises(InputError, match="scorer"):
-        rs.default_w_u("graspnet")
+        scorers.default_w_u("graspnet")
 
 
 def test_bad_inputs(scene):
@@ -315,4 +318,4 @@ def test_bad_inputs(scene):
     with pytest.raises(InputError, match="samples: expected shape"):
         rb.robust_score(rb.crop_count, pts, cps)
     with pytest.raises(InputError, match="quality_fn"):
-        rb.robust_score(lambda p, c: rs.crop_masks(c, p), pts[None], cps)
+        rb.robust_score(lambda p, c: cb.crop_masks(c, p), pts[None], cps)

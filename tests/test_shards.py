@@ -1,4 +1,4 @@
-"""Dataset shards: layout of DESIGN.md, determinism, rejected-view accounting."""
+"""Dataset shards: layout of docs/contracts.md, determinism, rejected-view accounting."""
 
 import json
 

@@ -10,7 +10,7 @@ import trimesh
 from jaxgrasp.cli import main
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85
-from jaxgrasp.sim import engines, kinematics, objects, trials
+from jaxgrasp.sim import engines, kinematics, objects, trial_loop, trials
 from jaxgrasp.sim.report import format_table
 from jaxgrasp.sim.scene import GRIPPER_PREFIX, MOUNT_BODY, build_scene, scene_for
 
@@ -142,7 +142,7 @@ def test_exploding_and_nan_states_are_invalid(box, box_settled, tmp_path, monkey
 
 def test_same_seed_gives_the_same_outcome(box, capsys):
     """run_trials twice with one seed (once through `jaxgrasp sim --json`): same trial."""
-    a = trials.run_trials("box", 1, seed=3, completion=False)
+    a = trial_loop.run_trials("box", 1, seed=3, completion=False)
     argv = ["sim", "--object", "box", "--trials", "1", "--seed", "3", "--no-completion", "--json"]
     assert main(argv) == 0
     doc = json.loads(capsys.readouterr().out)

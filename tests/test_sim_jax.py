@@ -11,7 +11,7 @@ from functools import partial
 import numpy as np
 import pytest
 
-from jaxgrasp.sim import engines, trials
+from jaxgrasp.sim import engines, many_objects, trials
 from jaxgrasp.sim.config import PhaseConfig, SimConfig, SuccessRule
 from jaxgrasp.sim.phases import schedule
 from jaxgrasp.sim.scene import scene_for
@@ -74,7 +74,7 @@ def test_early_exit_linesearch_gives_mjx_own_bits(menagerie_root):
     mid = engines.rollout(scene, q0, np.zeros((2, scene.model.nv)), ctrl[:, :start], [start])
     qp, qv, c = mid.qpos[:, 0], mid.qvel[:, 0], ctrl[:, start : start + 12]
 
-    mx = engines._mjx_model(scene, "jax")
+    mx = engines.mjx_model(scene, "jax")
     own = str(jax.make_jaxpr(lambda d: mjx.step(mx, d))(mjx.make_data(mx)))
     with engines.early_exit_linesearch():  # a new function: traced anew
         patched = str(jax.make_jaxpr(lambda d: mjx.step(mx, d))(mjx.make_data(mx)))
@@ -141,7 +141,7 @@ def test_batched_hulls_give_mjx_own_contacts(menagerie_root):
     out = engines.rollout(scene, q0, np.zeros((1, scene.model.nv)), ctrl, ends)
     qpos = jnp.asarray(out.qpos[0], jnp.float32)  # after each phase: pads on the pieces
 
-    mx = engines._mjx_model(scene, "jax")
+    mx = engines.mjx_model(scene, "jax")
     keys = list(cd._geom_groups(mx))
     plan_ = hull_batch._plan(mx, keys, cd)
     assert len({tag for tag, _, _ in plan_.values()}) == 3  # plane, capsule and box pairs
@@ -165,7 +165,7 @@ def test_batched_hulls_give_mjx_own_contacts(menagerie_root):
 
 @pytest.mark.slow
 def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
-    """One compiled MJX program for several objects (`engines.rollout_many`: hulls padded to
+    """One compiled MJX program for several objects (`rollout_many`: hulls padded to
     one count, the object's data per world) treats each world as the object's own scene: on
     a state of a pinch and lift of the box padded to the block's hull count, the same
     contacts and accelerations as the box's own MJX model; and the program steps both
@@ -209,13 +209,13 @@ def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
         c = d._impl.contact
         return c.dist, c.pos, c.frame, c.geom, d.qacc
 
-    run = engines._many_runner(tuple(scenes), (6, 12))
+    run = many_objects.many_runner(tuple(scenes), (6, 12))
     assert "body_mass" in run.tables and "geom_rbound" in run.tables
     # World 1, the padded box, through the block's model with the box's fields and hulls
     # gathered by a traced index (world 0 gathers the model's own values).
     q, v = (jnp.asarray(x[0], jnp.float32) for x in starts[1])
     with hull_batch.batched_hulls():
-        own = jax.jit(partial(forward, engines._mjx_model(scenes[1], "jax"), None))(q, v)
+        own = jax.jit(partial(forward, engines.mjx_model(scenes[1], "jax"), None))(q, v)
         many = jax.jit(lambda q, v, k: forward(*run.world(k), q, v))(q, v, jnp.int32(1))
     np.testing.assert_array_equal(many[3], own[3])  # the same pairs in the same slots
     for a, b in zip(many[:3], own[:3], strict=True):
@@ -225,7 +225,7 @@ def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
 
     qp = np.concatenate([s[0] for s in starts])
     qv = np.concatenate([s[1] for s in starts])
-    many = engines.rollout_many(scenes, qp, qv, np.concatenate(ctrls), [0, 1], [6, 12])
+    many = many_objects.rollout_many(scenes, qp, qv, np.concatenate(ctrls), [0, 1], [6, 12])
     assert not many.invalid.any() and np.isfinite(many.qpos).all()
     # Against each scene's own MJX rollout (not run here: another compile each) 12 steps
     # differed by up to 6e-5 (block) and 5e-4 (box) in qpos on the 2-core CPU: float32
@@ -233,5 +233,5 @@ def test_rollout_many_steps_each_object_as_its_own_scene(menagerie_root):
     # capsules sit 2-3.6 cm into the box's top in these states).
     assert np.abs(many.qvel).max() > 1e-3  # the worlds move
     with pytest.raises(ValueError, match="one structure"):
-        engines.rollout_many([scenes[0], build_scene(sim_object("box"), SHORT)], qp, qv,
+        many_objects.rollout_many([scenes[0], build_scene(sim_object("box"), SHORT)], qp, qv,
                              np.concatenate(ctrls), [0, 1], [6, 12])  # fmt: skip

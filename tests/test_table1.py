@@ -1,13 +1,16 @@
-"""eval/table1.py's ranking, planner skip and statistics, on hand-made candidate sets."""
+"""Table I (jaxgrasp.experiments): ranking, planner skip, statistics and the resumable trial
+loop, on hand-made candidate sets."""
+
+import dataclasses
 
 import jax
 import numpy as np
 import pytest
-from scripts import load_script  # tests/scripts.py
 
-table1 = load_script("eval/table1.py", "table1")
+from jaxgrasp.experiments import stats, table1, table1_report
+from jaxgrasp.sim import trial_loop
 
-K = table1.NUM_CANDIDATES
+K = table1.Table1Config().num_candidates
 
 
 def _data(score, std_sum, valid, robust=None):
@@ -51,10 +54,25 @@ def test_robust_ranking_uses_the_robust_score():
 
 
 def test_wilson_interval():
-    lo, hi = table1.wilson(5, 10)
+    lo, hi = stats.wilson(5, 10)
     assert lo < 0.5 < hi and lo == pytest.approx(1 - hi)
-    assert table1.wilson(0, 10)[0] == 0.0 and table1.wilson(10, 10)[1] == 1.0
-    assert table1.wilson(0, 0) == (0.0, 1.0)
+    assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
+    assert stats.wilson(0, 0) == (0.0, 1.0)
+
+
+def test_paired_bootstrap_sees_a_shared_spread_cancel():
+    """Two methods that differ by one success in 50 trials, on trials whose outcomes vary a
+    lot: the paired interval is tight around +2%; an unpaired reading would straddle 0."""
+    rng = np.random.default_rng(0)
+    a = [rng.integers(0, 2, 50).astype(float) for _ in range(2)]
+    b = [x.copy() for x in a]
+    b[0][np.flatnonzero(a[0] == 1)[0]] = 0.0  # method b misses one grasp that a took
+    mean, lo, hi = stats.paired_bootstrap(a, b)
+    assert mean == pytest.approx(0.01) and 0.0 <= lo <= mean <= hi <= 0.03
+    same = stats.paired_bootstrap(a, a)
+    assert same == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="same trials"):
+        stats.paired_bootstrap(a, [x[:-1] for x in a])
 
 
 def test_summary_precisions_and_bootstrap():
@@ -66,7 +84,7 @@ def test_summary_precisions_and_bootstrap():
         "a": {"methods": {"gpd": {"success": a, "causes": {"dropped": 4}}}},
         "b": {"methods": {"gpd": {"success": b, "causes": {"empty_close": 10}}}},
     }
-    s = table1.summarise(done, [m])["gpd"]
+    s = table1_report.summarise(done, [m])["gpd"]
     assert s["objects"]["a"]["p1"] == 1.0 and s["objects"]["a"]["p5"] == 0.5
     assert s["objects"]["b"]["p5"] == 0.0
     assert s["p1"] == 0.5 and s["p5"] == 0.25
@@ -77,41 +95,40 @@ def test_summary_precisions_and_bootstrap():
 
 def test_child_argv_drops_the_object_list():
     argv = ["--trials", "10", "--objects", "025_mug", "055_baseball", "--out", "x"]
-    assert table1._without_objects(argv) == ["--trials", "10", "--out", "x"]
-    assert table1._without_objects(["--seed", "1"]) == ["--seed", "1"]
+    assert table1.without_option(argv, "--objects") == ["--trials", "10", "--out", "x"]
+    assert table1.without_option(["--seed", "1"], "--objects") == ["--seed", "1"]
 
 
 def test_children_are_restarted_until_the_object_is_done(tmp_path):
     """A child that stops to continue afresh is started again; one that fails stops the run;
     one that exits 0 without outcomes is an error, not a loop."""
-    import argparse
     import json
     import subprocess
 
-    args = argparse.Namespace(out=tmp_path, trials=3, seed=0, scorers=["gpd"], impl="c",
-                              objects=["box", "mug"])  # fmt: skip
+    config = table1.Table1Config(objects=("box", "mug"), trials=3, scorers=("gpd",))
     started, script = [], {}
 
     def run(cmd):
-        name = cmd[cmd.index("--objects") + 1]
+        name = cmd[-1]
         started.append(name)
         rc = script[name].pop(0)
         if rc == 0:
-            done = {"tag": table1._tag(args), "impl": args.impl}
-            (tmp_path / f"outcomes_{name}.json").write_text(json.dumps(done))
+            done = {"tag": config.tag, "impl": config.impl}
+            table1.outcomes_file(tmp_path, name).write_text(json.dumps(done))
         return subprocess.CompletedProcess(cmd, rc if rc != "empty" else 0)
 
+    child = lambda name: ["child", "--objects", name]
     script.update(box=[table1.EXIT_RESUME, table1.EXIT_RESUME, 0], mug=[0])
-    assert table1.run_children(args, ["--trials", "3"], run) == 0
+    assert table1.run_children(config, tmp_path, child, run) == 0
     assert started == ["box", "box", "box", "mug"]
     started.clear()
-    assert table1.run_children(args, [], run) == 0 and started == []  # all cached
+    assert table1.run_children(config, tmp_path, child, run) == 0 and started == []  # all done
     for f in tmp_path.glob("outcomes_*.json"):
         f.unlink()
     script.update(box=[table1.EXIT_RESUME, 2], mug=[0])
-    assert table1.run_children(args, [], run) == 2 and started == ["box", "box"]
+    assert table1.run_children(config, tmp_path, child, run) == 2 and started == ["box", "box"]
     script.update(box=["empty"])
-    assert table1.run_children(args, [], run) == 1
+    assert table1.run_children(config, tmp_path, child, run) == 1
 
 
 def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
@@ -119,7 +136,7 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     what an uninterrupted run gives (each trial draws from its own generator)."""
     calls = []
 
-    def fake_trial(cloud, T_cam, model, scorers, seed, weights):
+    def fake_trial(cloud, T_cam, model, config, seed, weights):
         calls.append(seed)
         if len(calls) == 3 and fail["now"]:
             raise KeyboardInterrupt  # the run is stopped inside the third trial
@@ -129,18 +146,21 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
         }
 
     monkeypatch.setattr(table1, "perceive_trial", fake_trial)
+    config = table1.Table1Config(objects=("box",), trials=4, seed=3, scorers=("gpd",))
     part = tmp_path / "perception_box.part.npz"
+    store = lambda tag="t": trial_loop.TrialStore(part, tag)
+    run = lambda **kw: table1.perceive_object("box", config, None, {}, **kw)[1]
     fail = {"now": True}
     with pytest.raises(KeyboardInterrupt):
-        table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t")
+        run(store=store())
     assert part.is_file() and int(np.load(part)["done"]) == 2
     first_seeds = list(calls[:2])
     calls.clear()
     fail["now"] = False
-    _, resumed = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t")
+    resumed = run(store=store())
     assert len(calls) == 2  # trials 2 and 3 only
     calls.clear()
-    _, whole = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c")
+    whole = run()
     assert calls[:2] == first_seeds and len(calls) == 4
     whole_seeds = list(calls)
     assert resumed.keys() == whole.keys()
@@ -151,12 +171,10 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     part.unlink()
     calls.clear()
     for n in range(1, 4):
-        with pytest.raises(table1.PerceptionPaused, match=f"{n} of 4"):
-            table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t",
-                                   stop_after=1)  # fmt: skip
+        with pytest.raises(trial_loop.PerceptionPaused, match=f"{n} of 4"):
+            run(store=store(), stop_after=1)
         assert int(np.load(part)["done"]) == n
-    _, paused = table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t",
-                                       stop_after=1)  # fmt: skip
+    paused = run(store=store(), stop_after=1)
     assert calls == whole_seeds
     for k in whole:
         np.testing.assert_array_equal(paused[k], whole[k], err_msg=k)
@@ -164,11 +182,22 @@ def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):
     assert resumed["devices"].tolist() == [jax.devices()[0].device_kind]
     # Another run's tag (other trials, seed or scorers) does not reuse the file.
     calls.clear()
-    table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="other")
+    run(store=store("other"))
     assert len(calls) == 4
     # A cut-off file (a disk filled up mid-write elsewhere) starts the object over.
-    table1._save_part(part, "t", np.zeros((4, 7)), np.zeros(4, bool), [], [])
+    store().save(np.zeros((4, 7)), np.zeros(4, bool), [], [])
     part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
     calls.clear()
-    table1.perceive_object("box", 4, 3, ["gpd"], None, {}, "c", part=part, tag="t")
+    run(store=store())
     assert len(calls) == 4
+
+
+def test_presets_and_tag():
+    """The presets are the paper's protocol at 10 and 100 trials; the tag names what stored
+    results depend on, so another run's files are never reused."""
+    paper, full = table1.PRESETS["paper"], table1.PRESETS["full"]
+    assert len(paper.objects) == 10 and paper.trials == 10 and full.trials == 100
+    assert paper.tag == "v2 trials=10 seed=0 scorers=gpd,pointnet"
+    assert dataclasses.replace(paper, seed=1).tag != paper.tag
+    with pytest.raises(table1.InputError, match="W_u sweep"):
+        table1.Table1Config(scorers=("antipodal",))

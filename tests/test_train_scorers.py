@@ -10,8 +10,8 @@ import pytest
 from flax import nnx
 
 from jaxgrasp.grasp import gpd_net, pointnet
-from jaxgrasp.grasp import grasp_set as gs
-from jaxgrasp.grasp import train_scorers as ts
+from jaxgrasp.scorer_training import grasp_set as gs
+from jaxgrasp.scorer_training import train as ts
 
 REPO = Path(__file__).resolve().parents[1]
 N_PTS = 32  # points per crop in the tiny runs (the network takes any count)
@@ -138,7 +138,7 @@ def test_gpd_images_equal_the_whole_cloud_images():
     import trimesh
 
     from jaxgrasp.grasp.candidates import CandidateConfig, estimate_cloud_normals, grasp_candidates
-    from jaxgrasp.grasp.gpd_image import gpd_shadow, grasp_images
+    from jaxgrasp.grasp.gpd_images import gpd_shadow, grasp_images
 
     mesh = trimesh.creation.cylinder(radius=0.03, height=0.12)
     pts = np.asarray(trimesh.sample.sample_surface(mesh, 240, seed=0)[0], np.float32)

@@ -22,6 +22,7 @@ from jaxgrasp.data.camera import (
     look_at,
     render_depth,
 )
+from jaxgrasp.data.observe import ViewRejected
 from jaxgrasp.data.scene import (
     PlacementConfig,
     ViewConfig,
@@ -30,7 +31,7 @@ from jaxgrasp.data.scene import (
     stable_resting_poses,
 )
 from jaxgrasp.data.segment import fit_plane_ransac, largest_cluster, remove_table
-from jaxgrasp.data.views import ViewRejected, make_partial_view
+from jaxgrasp.data.views import make_partial_view
 from jaxgrasp.errors import InputError
 
 INTR = CameraIntrinsics()

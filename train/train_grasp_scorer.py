@@ -1,5 +1,5 @@
-"""Train the learned grasp scorers (thin: parses arguments, calls jaxgrasp.grasp's grasp_set,
-train_scorers and scorer_report).
+"""Train the learned grasp scorers (thin: parses arguments, calls jaxgrasp.scorer_training's
+grasp_set, train and report).
 
   JAXGRASP_YCB_ROOT=... JAXGRASP_GPD_ROOT=... python train/train_grasp_scorer.py \
       --scorer both --cache-dir runs/scorer_data
@@ -23,9 +23,9 @@ from typing import Literal
 import tyro
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.grasp import grasp_set as gs
-from jaxgrasp.grasp import scorer_report as sr
-from jaxgrasp.grasp import train_scorers as ts
+from jaxgrasp.scorer_training import grasp_set as gs
+from jaxgrasp.scorer_training import report as sr
+from jaxgrasp.scorer_training import train as ts
 
 
 @dataclass(frozen=True)

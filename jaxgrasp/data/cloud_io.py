@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.errors import InputError
+from jaxgrasp.validate import check_cloud
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz")
 # .npz keys tried in order: a completion file, a partial-view file, a plain cloud.
@@ -16,7 +17,7 @@ _NPZ_KEYS = ("partial", "points", "xyz", "cloud")
 
 def read_cloud(path: str | os.PathLike, min_points: int = 2) -> np.ndarray:
     """The (N, 3) float32 points of a cloud file; InputError for a missing, unreadable or
-    malformed file, or a bad cloud (see jaxgrasp.errors.check_cloud)."""
+    malformed file, or a bad cloud (see jaxgrasp.validate.check_cloud)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")

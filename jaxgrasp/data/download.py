@@ -28,8 +28,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from jaxgrasp.atomic import atomic_path
 from jaxgrasp.data import ycb
-from jaxgrasp.errors import MAX_EXTENT_M, InputError
+from jaxgrasp.errors import InputError
+from jaxgrasp.validate import MAX_EXTENT_M
 
 # The public YCB object-set data server (Calli et al. 2015); per-object archives
 # `<id>_google_16k.tgz` under this folder.
@@ -249,15 +251,9 @@ def _write_manifest(out: Path, entries: dict[str, dict], base_url: str) -> None:
         "license": _LICENSE,
         "objects": [entries[k] for k in sorted(entries)],
     }
-    fd, tmp = tempfile.mkstemp(prefix=".MANIFEST.", suffix=".tmp", dir=out)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(manifest, f, indent=1)
-            f.write("\n")
-        os.replace(tmp, out / ycb.MANIFEST_NAME)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_path(out / ycb.MANIFEST_NAME) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        json.dump(manifest, f, indent=1)
+        f.write("\n")
 
 
 def _is_complete(out: Path, entry: dict | None) -> bool:

@@ -21,7 +21,8 @@ import numpy as np
 import trimesh
 
 from jaxgrasp.data import ycb
-from jaxgrasp.errors import MAX_EXTENT_M, InputError
+from jaxgrasp.errors import InputError
+from jaxgrasp.validate import MAX_EXTENT_M
 
 SOURCES = ("file", "builtin", "procedural", "ycb")
 PROCEDURAL_PREFIX = "proc_"
@@ -104,7 +105,7 @@ def load_object(name: str, ycb_root: str | os.PathLike | None = None) -> trimesh
 
 def load_mesh_file(path: str | os.PathLike) -> trimesh.Trimesh:
     """Your own mesh (a fresh copy), checked: parseable, not degenerate, and in meters
-    (extent between MIN_MESH_EXTENT_M and errors.MAX_EXTENT_M, else InputError naming the
+    (extent between MIN_MESH_EXTENT_M and validate.MAX_EXTENT_M, else InputError naming the
     likely unit). Its frame is kept."""
     path = Path(path)
     if not path.is_file():

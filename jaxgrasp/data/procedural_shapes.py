@@ -3,7 +3,7 @@
 Every `build_<family>(**dims)` takes that family's dimensions (meters, or fractions where
 named `*_frac`) and returns a watertight, outward-wound trimesh.Trimesh in the object frame:
 z up, resting on its base at min z = 0, bounds centre at x = y = 0 (the YCB convention, see
-DESIGN.md section 3). Round shapes are surfaces of revolution of an (r, z) profile; parts are
+docs/contracts.md). Round shapes are surfaces of revolution of an (r, z) profile; parts are
 joined with the manifold boolean engine. No randomness here: `procedural.py` draws the dims.
 """
 

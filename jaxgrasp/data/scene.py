@@ -23,6 +23,9 @@ from scipy.sparse.csgraph import connected_components
 from jaxgrasp.data.camera import look_at
 from jaxgrasp.errors import InputError
 
+# The table top in the world frame, as a support plane (a, b, c, d): a x + b y + c z + d = 0
+# with (a, b, c) pointing up, toward the objects on it.
+TABLE_PLANE = (0.0, 0.0, 1.0, 0.0)
 # Hull triangles whose normals differ by less than this are one resting pose (a box face is
 # two triangles; a finely tessellated round side gives many near-identical ones).
 POSE_MERGE_DEG = 3.0

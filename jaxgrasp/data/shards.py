@@ -1,4 +1,4 @@
-"""Datasets of partial views as .npz shards (the DESIGN.md "Dataset shard" format).
+"""Datasets of partial views as .npz shards (the "Dataset shard" of docs/contracts.md).
 
 A shard holds V views of objects of one split:
   partial      (V, 2048, 3) float32  the partial cloud, world frame, resampled by FPS
@@ -130,7 +130,8 @@ def draw_view(name: str, mesh, index: int, cfg: DatasetConfig, rejected: Counter
     Returns the PartialView, or None when every attempt was rejected; each rejection's
     reason is counted in `rejected`.
     """
-    from jaxgrasp.data.views import ViewRejected, make_partial_view
+    from jaxgrasp.data.observe import ViewRejected
+    from jaxgrasp.data.views import make_partial_view
 
     for attempt in range(cfg.max_attempts):
         rng = view_rng(cfg.seed, name, index, attempt)

@@ -16,14 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from jaxgrasp.data.camera import (
-    HIT_OBJECT,
-    CameraIntrinsics,
-    SensorConfig,
-    apply_sensor,
-    backproject,
-    object_window,
-    render_depth,
+from jaxgrasp.data.camera import CameraIntrinsics, SensorConfig
+from jaxgrasp.data.observe import (
+    DEFAULT_INTRINSICS,
+    DEFAULT_SEGMENT,
+    DEFAULT_SENSOR,
+    ViewRejected,
+    observe,
 )
 from jaxgrasp.data.scene import (
     PlacementConfig,
@@ -32,11 +31,12 @@ from jaxgrasp.data.scene import (
     place_on_table,
     sample_camera,
 )
-from jaxgrasp.data.segment import SegmentConfig, largest_cluster, remove_table
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.data.segment import SegmentConfig
+from jaxgrasp.errors import InputError
+from jaxgrasp.validate import check_cloud
 
 # Ground-truth clouds: 8192 points, the completion network's output size (3DSGrasp / PoinTr
-# setting, DESIGN.md section 1).
+# setting: 2048 points in, 8192 out).
 N_COMPLETE = 8192
 # Fewest object points a usable view must have (the network's input is 2048 after FPS).
 MIN_VIEW_POINTS = 256
@@ -47,10 +47,7 @@ _COMPLETE_CACHE: dict[tuple[str, int], np.ndarray] = {}
 _COMPLETE_CACHE_SIZE = 256
 # Default configs (frozen, shared).
 DEFAULT_VIEW = ViewConfig()
-DEFAULT_SENSOR = SensorConfig()
-DEFAULT_INTRINSICS = CameraIntrinsics()
 DEFAULT_PLACEMENT = PlacementConfig()
-DEFAULT_SEGMENT = SegmentConfig()
 
 
 @dataclass
@@ -72,19 +69,6 @@ class PartialView:
     view_params: np.ndarray
     name: str
     n_raw: int
-
-
-class ViewRejected(Exception):
-    """A sampled view that is not usable; `reason` is a short machine-readable tag.
-
-    Reasons: object_out_of_view, object_clipped (touches the image border),
-    object_out_of_range (parts nearer or farther than the sensor range), table_not_found,
-    too_few_points.
-    """
-
-    def __init__(self, reason: str, detail: str = ""):
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
 
 
 @contextlib.contextmanager
@@ -128,45 +112,6 @@ def _check_mesh(mesh) -> None:
     check_cloud(mesh.vertices, name="mesh vertices", min_points=3)
 
 
-def _check_visibility(hit_id, depth, sensor_cfg: SensorConfig) -> None:
-    """Raise ViewRejected unless the whole object lies inside the image and the range."""
-    obj = hit_id == HIT_OBJECT
-    if not obj.any():
-        raise ViewRejected("object_out_of_view", "no pixel sees the object")
-    border = obj[0].any() or obj[-1].any() or obj[:, 0].any() or obj[:, -1].any()
-    if border:
-        raise ViewRejected("object_clipped", "the object touches the image border")
-    z = depth[obj]
-    if z.min() < sensor_cfg.min_depth or z.max() > sensor_cfg.max_depth:
-        raise ViewRejected("object_out_of_range", f"object depth {z.min():.3f}-{z.max():.3f} m")
-
-
-def _segment(pts_world, depth, rng, sensor_cfg: SensorConfig, seg_cfg: SegmentConfig):
-    """Mask (K,) of the object points: table removed, then the main cluster (+ near ones)."""
-    band = np.maximum(
-        seg_cfg.table_threshold,
-        seg_cfg.noise_sigmas * sensor_cfg.sigma(depth) + sensor_cfg.depth_unit,
-    )
-    try:
-        above = remove_table(
-            pts_world,
-            rng,
-            band,
-            seg_cfg.ransac_iters,
-            seg_cfg.max_tilt_deg,
-            seg_cfg.min_table_inliers,
-        )
-    except InputError as e:
-        raise ViewRejected("table_not_found", str(e)) from None
-    keep = np.flatnonzero(above)
-    cluster = largest_cluster(
-        pts_world[keep], seg_cfg.cluster_radius, seg_cfg.cluster_min_points, seg_cfg.merge_gap
-    )
-    mask = np.zeros(len(pts_world), dtype=bool)
-    mask[keep[cluster]] = True
-    return mask
-
-
 def make_partial_view(
     mesh: trimesh.Trimesh,
     rng: np.random.Generator,
@@ -191,36 +136,18 @@ def make_partial_view(
     v_world = trimesh.transform_points(mesh.vertices, T_world_obj)
     target = v_world.min(axis=0) / 2 + v_world.max(axis=0) / 2
     T_world_cam, view_params = sample_camera(rng, target, view_cfg)
-    window = None
-    if seg_cfg.roi_margin is not None:
-        window = object_window(
-            mesh, T_world_cam, intr, T_world_obj, seg_cfg.roi_margin, seg_cfg.roi_min_margin_px
-        )
-        if window is None:
-            raise ViewRejected("object_out_of_view", "the object's box is outside the image")
-    depth, normal_dot, hit_id = render_depth(
-        mesh, T_world_cam, intr, T_world_mesh=T_world_obj, window=window
-    )
-    _check_visibility(hit_id, depth, sensor_cfg)
-    if window is not None:
-        u0, u1, v0, v1 = window
-        depth, normal_dot = depth[v0:v1, u0:u1], normal_dot[v0:v1, u0:u1]
-    depth = apply_sensor(depth, normal_dot, sensor_cfg, rng)
-    pts_cam, _ = backproject(depth, intr, window)
-    # float32 holds world coordinates within 3 m to ~0.2 um, far below the sensor noise.
-    pts_world = pts_cam @ T_world_cam[:3, :3].T.astype(np.float32)
-    pts_world += T_world_cam[:3, 3].astype(np.float32)
-    mask = _segment(pts_world, pts_cam[:, 2], rng, sensor_cfg, seg_cfg)
-    if mask.sum() < min_points:
-        raise ViewRejected("too_few_points", f"{int(mask.sum())} object points < {min_points}")
+    obs = observe(mesh, T_world_obj, T_world_cam, rng, sensor_cfg, intr, seg_cfg,
+                  require_visible=True)  # fmt: skip
+    if len(obs.points) < min_points:
+        raise ViewRejected("too_few_points", f"{len(obs.points)} object points < {min_points}")
     complete = trimesh.transform_points(complete_cloud(mesh, n_complete), T_world_obj)
     return PartialView(
-        partial_world=pts_world[mask],
-        partial_cam=pts_cam[mask],
+        partial_world=obs.points,
+        partial_cam=obs.points_cam,
         T_world_cam=T_world_cam,
         T_world_obj=T_world_obj,
         complete_world=complete.astype(np.float32),
         view_params=view_params,
         name=name,
-        n_raw=len(pts_cam),
+        n_raw=obs.n_raw,
     )

@@ -32,20 +32,21 @@ SPLIT_RESOURCE = "ycb_split.json"
 SPLITS = ("train", "val", "test")
 
 # The ten real-robot objects of the paper's Table I ("Measuring Uncertainty in Shape Completion
-# to Improve Grasp Quality", 2024) mapped to YCB ids, as tabulated in the README of the YCB data
-# folder. The drill box is not in YCB; 003_cracker_box is a box of similar size standing in.
-PAPER_OBJECTS: tuple[str, ...] = (
-    "001_chips_can",  # Pringles
-    "003_cracker_box",  # Drill box (stand-in)
-    "006_mustard_bottle",  # Mustard
-    "025_mug",  # Mug
-    "021_bleach_cleanser",  # Cleanser
-    "052_extra_large_clamp",  # Clamps (biggest)
-    "035_power_drill",  # Drill
-    "009_gelatin_box",  # Jell-o
-    "055_baseball",  # Baseball
-    "019_pitcher_base",  # Pitcher with lid
-)
+# to Improve Grasp Quality", 2024): YCB id -> the paper's name, as tabulated in the README of
+# the YCB data folder, in the paper's column order. The drill box is not in YCB;
+# 003_cracker_box is a box of similar size standing in (marked * in the tables).
+PAPER_OBJECTS: dict[str, str] = {
+    "001_chips_can": "Pringles",
+    "003_cracker_box": "Drill box*",
+    "006_mustard_bottle": "Mustard",
+    "025_mug": "Mug",
+    "021_bleach_cleanser": "Cleanser",
+    "052_extra_large_clamp": "Clamps",
+    "035_power_drill": "Drill",
+    "009_gelatin_box": "Jell-o",
+    "055_baseball": "Baseball",
+    "019_pitcher_base": "Pitcher",
+}
 
 _HOW_TO_GET = f"set {ENV_VAR} to a YCB folder or run `jaxgrasp data download-ycb DIR`"
 _MAX_CACHED_MESHES = 128

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.candidates_filters import (
     APERTURE_WIDE,
     COLLISION,
@@ -49,8 +49,8 @@ from jaxgrasp.grasp.candidates_filters import (
     to_frame,
 )
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, HandGeometry, make_pose
-from jaxgrasp.ops.knn import is_concrete
 from jaxgrasp.ops.normals import estimate_normals, estimate_normals_radius
+from jaxgrasp.validate import check_cloud, is_concrete
 
 FILTERS = ("sample", "collision", "enclosure", "aperture", "antipodal")
 _CODE = {name: i + 1 for i, name in enumerate(FILTERS)}  # 0 = valid
@@ -118,7 +118,7 @@ class Candidates:
     """C = num_samples * num_orientations grasp candidates of one cloud (leading batch axes
     when vmapped). Frames: the input cloud's; lengths in m.
 
-    poses (C, 4, 4): T_frame_grasp, DESIGN.md's grasp frame (x approach, y closing, origin
+    poses (C, 4, 4): T_frame_grasp, docs/contracts.md's grasp frame (x approach, y closing, origin
       the TCP between the pad centres); the TCP is centred on the closing-region points when
       the open hand fits there, else at GPD's finger placement (`offsets` says by how much).
     widths (C,): GPD's grasp width, the closing-region points' extent along y.
@@ -350,11 +350,10 @@ def grasp_candidates(
 ) -> Candidates:
     """GPD's grasp candidates of a cloud given in meters, with the user-facing checks.
 
-    Raises InputError for a malformed cloud (see `errors.check_cloud`), fewer than
+    Raises InputError for a malformed cloud (see `validate.check_cloud`), fewer than
     MIN_POINTS valid points, or normals of the wrong shape. Normals are estimated
-    (`estimate_cloud_normals`) when not given. key defaults to PRNGKey(0). With
-    config.max_neighbors None, the hand search sees each sample's whole neighbourhood (exact)
-    padded to `neighbourhood_bucket` of the largest one (one extra host sync).
+    (`estimate_cloud_normals`) when not given. key defaults to PRNGKey(0). The search itself
+    is `search_candidates`.
     """
     pts = check_cloud(points, "points", min_points=MIN_POINTS)
     m = np.ones(len(pts), bool) if mask is None else np.asarray(mask, bool)
@@ -379,11 +378,28 @@ def grasp_candidates(
             raise InputError("sample_idx: expected a non-empty 1-D array of point indices")
         if sample_idx.min() < 0 or sample_idx.max() >= len(pts):
             raise InputError(f"sample_idx: indices must lie in [0, {len(pts)})")
+    return search_candidates(pts, normals, m, key, sample_idx, config, geom)
+
+
+def search_candidates(
+    points: Float[ArrayLike, "N 3"],
+    normals: Float[ArrayLike, "N 3"],
+    mask: Bool[ArrayLike, " N"],
+    key: PRNGKeyArray,
+    sample_idx: Int[ArrayLike, " S"] | None = None,
+    config: CandidateConfig = CandidateConfig(),
+    geom: HandGeometry = ROBOTIQ_2F85,
+) -> Candidates:
+    """`grasp_candidates` on checked inputs (float32 points (N, 3) with at least MIN_POINTS
+    valid, unit normals (N, 3), mask (N,) bool, a key): no checks here. With
+    config.max_neighbors None, the hand search sees each sample's whole neighbourhood
+    (exact), padded to `neighbourhood_bucket` of the largest one (one extra host sync)."""
     if config.max_neighbors is not None:
-        return generate_candidates(pts, normals, m, key, sample_idx, config=config, geom=geom)
-    arrays = _check_arrays(pts, normals, m)
+        return generate_candidates(points, normals, mask, key, sample_idx, config=config,
+                                   geom=geom)  # fmt: skip
+    arrays = _check_arrays(points, normals, mask)
     prep = _prepare_jit(*arrays, key, sample_idx, config=config, geom=geom)
-    max_nb = neighbourhood_bucket(int(jnp.max(prep[3])), len(pts))
+    max_nb = neighbourhood_bucket(int(jnp.max(prep[3])), len(points))
     return _search_jit(*arrays, *prep, max_nb=max_nb, config=config, geom=geom)
 
 

@@ -1,6 +1,6 @@
 """The parallel-jaw hand: GPD-style geometry, the grasp frame, contact points, converters.
 
-Grasp frame (DESIGN.md): a 4x4 pose T_frame_grasp whose rotation columns are x = approach
+Grasp frame (docs/contracts.md): a 4x4 pose T_frame_grasp whose rotation columns are x = approach
 (from the palm toward the object), y = closing direction (the fingers move along +-y),
 z = x cross y; its origin is the tool centre point (TCP), midway between the two finger pads'
 centres. width is the opening along y, 0..max_aperture.

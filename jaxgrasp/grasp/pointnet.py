@@ -45,7 +45,7 @@ REFERENCE_ENV = "JAXGRASP_POINTNETGPD_ROOT"
 REFERENCE_WEIGHTS = "reference_weights.npz"
 
 # PointNetGPD's gripper frame is (approach, binormal, binormal x approach): our grasp frame
-# (DESIGN.md: x approach, y closing, z = x cross y) with z negated, a left-handed frame.
+# (docs/contracts.md: x approach, y closing, z = x cross y) with z negated, a left-handed frame.
 GRASP_TO_POINTNETGPD = np.diag([1.0, 1.0, -1.0]).astype(np.float32)
 
 
@@ -402,7 +402,7 @@ def crop_to_gripper(
 
     Args:
       points: (N, 3) cloud in `frame`, metres.
-      T_frame_grasp: (4, 4) grasp pose in `frame` (DESIGN.md's grasp frame: x approach,
+      T_frame_grasp: (4, 4) grasp pose in `frame` (docs/contracts.md's grasp frame: x approach,
         y closing, z = x cross y, origin at the tool centre point).
       region: the box in the grasp frame (`ClosingRegion`).
       n_points: the fixed count the network takes (PointNetGPD: 500).

@@ -13,18 +13,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.grasp.rescore import (
-    _concrete,
-    _float,
-    _inside,
-    _local,
-    _mask,
-    _shape,
-    box_frame,
-    check_nonnegative,
-    crop_masks,
-    rank_scores,
-)
+from jaxgrasp.grasp.contact_box import box_coords, box_frame, crop_masks, inside_box
+from jaxgrasp.grasp.rescore import rank_scores
+from jaxgrasp.validate import as_float32, check_nonnegative, check_shape, is_concrete, resolve_mask
 
 SUPPORT_CELLS = 4  # cells per box axis of `support_quality`'s occupancy grid (4^3 = 64)
 
@@ -36,8 +27,8 @@ def crop_count(points, contact_points, point_mask=None) -> Float[Array, " g"]:
 
 def _occupancy(contact_points, points, point_mask, cells: int):
     center, axes, half = box_frame(contact_points)
-    local = _local(points, center, axes)
-    inside = _inside(local, half) & point_mask
+    local = box_coords(points, center, axes)
+    inside = inside_box(local, half) & point_mask
     u = [
         jnp.clip(jnp.floor((x + h) / jnp.maximum(2.0 * h, 1e-9) * cells), 0, cells - 1)
         for x, h in zip(local, half, strict=True)
@@ -118,16 +109,16 @@ def robust_score(
     k = check_nonnegative(kappa, "kappa")
     if sample_batch is not None and (not isinstance(sample_batch, int) or sample_batch < 1):
         raise InputError(f"sample_batch: expected a positive int or None, got {sample_batch!r}")
-    samples = _float(samples, "samples")
-    _shape(samples, (None, None, 3), "samples", "(T, N, 3)")
+    samples = as_float32(samples, "samples")
+    check_shape(samples, (None, None, 3), "samples", "(T, N, 3)")
     if 0 in samples.shape:
         raise InputError(f"samples: empty, shape {tuple(samples.shape)}")
-    if _concrete(samples) and not bool(jnp.all(jnp.isfinite(samples))):
+    if is_concrete(samples) and not bool(jnp.all(jnp.isfinite(samples))):
         raise InputError("samples: NaN or Inf coordinates")
     g_shape = jax.eval_shape(lambda s: quality_fn(s, *quality_args), samples[0]).shape
     if len(g_shape) != 1:
         raise InputError(f"quality_fn: must return shape (G,), returned {g_shape}")
-    grasp_mask = _mask(grasp_mask, g_shape[0], "grasp_mask")
+    grasp_mask = resolve_mask(grasp_mask, g_shape[0], "grasp_mask")
     return _robust(
         quality_fn, samples, tuple(quality_args), jnp.float32(k), grasp_mask, sample_batch
     )

@@ -1,6 +1,6 @@
 """Shape completion with Monte Carlo dropout uncertainty: one jitted call for all passes.
 
-The method's step 3 (DESIGN.md section 1): dropout stays on at inference, T = 60 passes; the
+The method's step 3: dropout stays on at inference, T = 60 passes; the
 spread of each output point over the passes is its uncertainty. Here the partial is sampled
 and normalised once, `CompletionNet.encode` (FPS, DGCNN grouping, embeddings: everything
 before the first dropout) runs once, and `decode` runs as one `vmap` over T dropout keys.
@@ -24,9 +24,10 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.errors import InputError
 from jaxgrasp.models.pointr import CompletionNet, mc_decode
 from jaxgrasp.ops import farthest_point_sample
+from jaxgrasp.validate import check_cloud
 
 logger = logging.getLogger(__name__)
 
@@ -280,7 +281,7 @@ def complete(
     the input points), so the per-index mean and std are statistics of one point. Input
     points are copied from the encoder input: their std is exactly 0.
 
-    Raises InputError for a bad cloud (see jaxgrasp.errors.check_cloud) or num_samples < 1.
+    Raises InputError for a bad cloud (see jaxgrasp.validate.check_cloud) or num_samples < 1.
     """
     graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
     key = _as_key(key)

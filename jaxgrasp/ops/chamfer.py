@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from jaxgrasp.ops.knn import DEFAULT_CHUNK, check_points, knn, resolve_mask
+from jaxgrasp.ops.knn import DEFAULT_CHUNK, knn
+from jaxgrasp.validate import check_points, resolve_mask
 
 
 def safe_sqrt(x: Float[Array, "*shape"]) -> Float[Array, "*shape"]:

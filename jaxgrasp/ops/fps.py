@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.ops.knn import check_points, is_concrete, resolve_mask
+from jaxgrasp.validate import check_points, is_concrete, resolve_mask
 
 GPU_UNROLL = 16  # FPS steps per loop iteration on accelerators (see _fps)
 # Largest cloud `_fps_kernel` takes on a GPU: 4 floats a point in the registers of one

@@ -16,32 +16,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxgrasp.errors import InputError
+from jaxgrasp.validate import check_points, resolve_mask
 
 # Query rows handled per chunk: 2048 x 16384 float32 distances = 128 MiB, small on any device.
 DEFAULT_CHUNK = 2048
-
-
-def check_points(points, name: str) -> None:
-    """Raise InputError unless `points` has shape (N, 3) with N >= 1 (checked at trace time)."""
-    shape = tuple(jnp.shape(points))
-    if len(shape) != 2 or shape[1] != 3:
-        raise InputError(f"{name}: expected shape (N, 3), got {shape}")
-    if shape[0] == 0:
-        raise InputError(f"{name}: the cloud is empty")
-
-
-def resolve_mask(mask, n: int, name: str) -> Bool[Array, " n"]:
-    """The validity mask as bool (n,); all True when `mask` is None."""
-    if mask is None:
-        return jnp.ones((n,), dtype=bool)
-    if tuple(jnp.shape(mask)) != (n,):
-        raise InputError(f"{name}: expected shape ({n},), got {tuple(jnp.shape(mask))}")
-    return jnp.asarray(mask).astype(bool)
-
-
-def is_concrete(x) -> bool:
-    """True when `x` holds a value now (not a tracer inside jit/vmap/grad)."""
-    return not isinstance(x, jax.core.Tracer)
 
 
 def masked_mean_point(points: Float[Array, "n 3"], mask: Bool[Array, " n"]) -> Float[Array, " 3"]:

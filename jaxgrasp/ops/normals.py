@@ -23,7 +23,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.ops.knn import check_points, knn, masked_mean_point, resolve_mask
+from jaxgrasp.ops.knn import knn, masked_mean_point
+from jaxgrasp.validate import check_points, resolve_mask
 
 # Neighbourhood size: k = 16 is a common default for PCA normals (Open3D's tutorials use 30,
 # PCL examples 10-20); small enough to keep detail on a 2048-8192 point object.

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.ops.knn import check_points, is_concrete, resolve_mask
+from jaxgrasp.validate import check_points, is_concrete, resolve_mask
 
 # Sort key for masked-out points: after every real voxel key (keys are >= 0).
 _PAD_KEY = jnp.iinfo(jnp.int32).max

@@ -8,7 +8,8 @@ arm          the initial (viewing) pose; pre-grasp / grasp / lift IK per grasp; 
 phases       the fixed-length phase schedule as one control sequence per grasp
 engines      the same rollout on MuJoCo C ("c"), MJX ("jax") or MJX on Warp ("warp")
 outcomes     the success rule and the failure causes, measured on recorded states
-perception   the wrist camera's partial view and the pipeline's top grasps
-trials       reset + settle, execute_grasps (world-frame grasps -> outcomes), run_trials
+perception   the wrist camera's partial view (`jaxgrasp.perception.observe`) and its grasps
+trials       reset + settle, execute_grasps (world-frame grasps -> outcomes), the planner check
+trial_loop   the trial loop with a pluggable perception step and resume files; run_trials
 report       results as JSON and as a table (`jaxgrasp sim`)
 """

@@ -1,7 +1,7 @@
 """Arm configurations of a trial: the initial (viewing) pose and, per grasp, IK for the
 pre-grasp, the grasp and the lifted pose, plus the joint offsets of the shake.
 
-World frame, meters, radians. A grasp pose T_world_grasp is DESIGN.md's grasp frame (x =
+World frame, meters, radians. A grasp pose T_world_grasp is docs/contracts.md's grasp frame (x =
 approach, y = closing, origin at the TCP); the 2F-85 is symmetric under a half turn about the
 approach, so each grasp is also tried with y and z flipped and the better reachable one kept.
 """

@@ -1,7 +1,7 @@
 """Configuration of the grasp trials: physics, scene layout, phase schedule, success rule.
 
 Every number is named once here, with the reason it has its value. Meters, seconds, radians,
-kilograms; the world frame has z up and the table top at z = 0 (DESIGN.md section 3).
+kilograms; the world frame has z up and the table top at z = 0 (docs/contracts.md).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ MJX_CAPS = ("max_geom_pairs", "max_contact_points")  # MJX's numerics; PhysicsCo
 class PhysicsConfig:
     """Simulation options and contact parameters (MuJoCo units: m, s, kg).
 
-    timestep: 0.002 s, MuJoCo's default; a grasp is ~5 s = ~2600 steps (DESIGN.md section 4).
+    timestep: 0.002 s, MuJoCo's default; a grasp is ~5 s = ~2600 steps (docs/sim_protocol.md).
       Stable with the Gen3's stiffest servo (kp 2000 on a link of ~0.04 kg m^2 reflected
       inertia: period ~2 pi sqrt(0.04 / 2000) = 0.028 s, 14 steps) under implicitfast.
     integrator: "implicitfast", the Menagerie Gen3's own option (the servos' kv damping is

@@ -9,7 +9,8 @@ SuccessRule.max_speed or the object beyond max_extent at any step).
   loop (the CPU path and the tests').
 - "jax": MJX; one jitted function, vmap over worlds of a lax.scan over steps (the GPU path).
 - "warp": the same MJX code with impl="warp" (MuJoCo Warp, `pip install mujoco-mjx[warp]`).
-Both start from a zero warm start; C runs in float64, MJX in float32.
+Both start from a zero warm start; C runs in float64, MJX in float32. Worlds of several
+objects in one MJX program: `many_objects.rollout_many`.
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def _rollout_c(scene: Scene, qpos0, qvel0, controls, record) -> Rollout:
     return Rollout(np.concatenate(qpos), np.concatenate(qvel), np.concatenate(bad))
 
 
-def _import_mjx():
+def import_mjx():
     """mujoco.mjx; its import prints "Failed to import warp" to stdout when MuJoCo Warp is
     absent, which would corrupt `jaxgrasp sim --json`: that goes to stderr instead."""
     try:
@@ -96,8 +97,8 @@ def _import_mjx():
 
 
 @functools.lru_cache(maxsize=4)
-def _mjx_model(scene: Scene, impl: str):
-    mjx = _import_mjx()
+def mjx_model(scene: Scene, impl: str):
+    mjx = import_mjx()
     if impl == "warp":
         try:
             import mujoco_warp  # noqa: F401
@@ -108,7 +109,7 @@ def _mjx_model(scene: Scene, impl: str):
     return mjx.put_model(scene.model, impl=impl)
 
 
-def _bad_of(scene: Scene):
+def bad_state_of(scene: Scene):
     """d -> bool: the world's state is NaN/Inf, moving faster than the success rule's
     max_speed, or its object beyond max_extent (an exploding state, reported invalid)."""
     import jax.numpy as jnp
@@ -124,7 +125,7 @@ def _bad_of(scene: Scene):
     return bad_of
 
 
-def _scan_rollout(mjx, mx, d, controls, segments: tuple[int, ...], bad_of):
+def scan_rollout(mjx, mx, d, controls, segments: tuple[int, ...], bad_of):
     """MJX steps of data `d` under model `mx` for controls (T, nu) in one `lax.scan` (one
     compiled step body): (qpos (R, nq), qvel (R, nv)) after each recorded step count of
     `segments` (written into a small buffer instead of stacking all T states) and whether
@@ -164,13 +165,13 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: 
     import jax
     import jax.numpy as jnp
 
-    mjx = _import_mjx()
-    mx = _mjx_model(scene, impl)
-    bad_of = _bad_of(scene)
+    mjx = import_mjx()
+    mx = mjx_model(scene, impl)
+    bad_of = bad_state_of(scene)
 
     def one(qpos0, qvel0, controls):
         d = mjx.make_data(mx, impl=impl).replace(qpos=qpos0, qvel=qvel0)
-        return _scan_rollout(mjx, mx, d, controls, segments, bad_of)
+        return scan_rollout(mjx, mx, d, controls, segments, bad_of)
 
     jitted = jax.jit(jax.vmap(one))
     early = impl == "jax" and linesearch == "early"
@@ -202,144 +203,27 @@ def _mjx_runner(scene: Scene, impl: str, segments: tuple[int, ...], linesearch: 
     return run
 
 
-# Fields of MJX's Model that may differ between the scenes of one structure (objects padded to
-# one hull count) without being per-world data: the JAX step never reads them (the meshes'
-# raw arrays and counts: their convex data go through `hull_batch.hull_data`; `geom_sameframe`
-# is the Warp step's; the hfield bounds are hfields').
-_UNREAD = ("nmeshvert", "nmeshnormal", "nmeshface", "nmeshgraph", "nmeshpoly", "nmeshpolyvert",
-           "nmeshpolymap", "nmeshtexvert", "mesh_vertadr", "mesh_vertnum", "mesh_faceadr",
-           "mesh_bvhadr", "mesh_bvhnum", "mesh_normaladr", "mesh_normalnum", "mesh_graphadr",
-           "mesh_texcoordadr", "mesh_texcoordnum", "mesh_polyadr", "mesh_polynum",
-           "mesh_polyvertadr", "mesh_polyvertnum", "mesh_polymapadr", "mesh_polymapnum",
-           "mesh_vert", "mesh_normal", "mesh_face", "mesh_facenormal", "mesh_graph",
-           "mesh_texcoord", "mesh_facetexcoord", "mesh_polynormal", "mesh_polyvert",
-           "mesh_polymap", "mesh_pos", "mesh_quat", "mesh_scale", "geom_sameframe",
-           "_sizes", "_impl.geom_rbound_hfield", "_impl.mesh_convex")  # fmt: skip
-
-
-def _differing_fields(models, prefix: str = "") -> dict[str, list]:
-    """{dotted path: [value per model]} of the array fields whose values differ between the
-    MJX models (same structure assumed); ValueError for a differing field of another kind."""
-    import dataclasses
-
-    import jax
-
-    out = {}
-    for f in dataclasses.fields(models[0]):
-        path = prefix + f.name
-        vals = [getattr(m, f.name) for m in models]
-        if path in _UNREAD:
-            continue
-        if dataclasses.is_dataclass(vals[0]):
-            out.update(_differing_fields(vals, path + "."))
-            continue
-        if isinstance(vals[0], jax.Array):
-            arrs = [np.asarray(v) for v in vals]
-            if len({a.shape for a in arrs}) > 1:
-                raise ValueError(f"the scenes differ in the shape of {path}: not one structure")
-            if not all(np.array_equal(a, arrs[0]) for a in arrs[1:]):
-                out[path] = arrs
-            continue
-        try:
-            same = all(np.array_equal(np.asarray(v), np.asarray(vals[0])) for v in vals[1:])
-        except (TypeError, ValueError):
-            same = all(v == vals[0] for v in vals[1:])
-        if not same:
-            raise ValueError(f"the scenes differ in {path}, which MJX treats as static: "
-                             "not one structure")  # fmt: skip
-    return out
-
-
-@functools.lru_cache(maxsize=4)
-def _many_runner(scenes: tuple[Scene, ...], segments: tuple[int, ...], linesearch: str = "early"):
-    """`_mjx_runner` for scenes of one structure holding different objects (their hulls padded
-    to one count, `objects.pad_hulls`): one jitted (qpos0 (N, nq), qvel0 (N, nv), controls
-    (N, T, nu), which (N,) int) -> (qpos, qvel, bad), world i stepping scenes[which[i]].
-
-    The first scene's MJX model is the trace's constant; the fields that differ between the
-    scenes (the object's mass, inertia, frame and geom sizes, and what MuJoCo derives from
-    them: subtree masses, inverse weights, mean inertia) are stacked per scene and gathered
-    per world, and the object's hulls collide with each world's own convex data
-    (`hull_batch.hull_data`, padded to common sizes). Impl "jax" only (batched hulls)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxgrasp.sim import hull_batch
-
-    mjx = _import_mjx()
-    mxs = [_mjx_model(s, "jax") for s in scenes]
-    first = scenes[0]
-    mesh_ids = tuple(int(i) for i in first.model.geom_dataid[first.object_geoms])
-    for s in scenes:
-        ids = tuple(int(i) for i in s.model.geom_dataid[s.object_geoms])
-        if s.model.nq != first.model.nq or ids != mesh_ids:
-            raise ValueError("rollout_many: the scenes are not of one structure (pad their "
-                             "objects to one hull count: objects.pad_hulls)")  # fmt: skip
-    if len(mesh_ids) < 2:
-        raise ValueError("rollout_many: pad the objects to at least 2 hulls")
-    tables = {k: jnp.asarray(np.stack(v)) for k, v in _differing_fields(mxs).items()}
-    convex = [mx._impl.mesh_convex[i] for mx in mxs for i in mesh_ids]
-    stacked = hull_batch.stack_convex(convex)
-    hulls = {k: jnp.asarray(v.reshape((len(scenes), len(mesh_ids)) + v.shape[1:]))
-             for k, v in stacked.items()}  # fmt: skip
-    base = mxs[0]
-    bad_of = _bad_of(first)
-
-    def world(which):
-        """(MJX model, hull data) of scene `which` (an int or a traced index); MJX's
-        functions of that model, traced inside `hull_batch.hull_data(mesh_ids, data)`
-        and `batched_hulls()`, treat the world as that scene."""
-        mx = base.tree_replace({k: v[which] for k, v in tables.items()})
-        return mx, {k: v[which] for k, v in hulls.items()}
-
-    def one(qpos0, qvel0, controls, which):
-        mx, own = world(which)
-        d = mjx.make_data(base).replace(qpos=qpos0, qvel=qvel0)
-        with hull_batch.hull_data(mesh_ids, own):
-            return _scan_rollout(mjx, mx, d, controls, segments, bad_of)
-
-    jitted = jax.jit(jax.vmap(one))
-
-    def run(qpos0, qvel0, controls, which):
-        with early_exit_linesearch(linesearch == "early"), batched_hulls(True):
-            return jitted(qpos0, qvel0, controls, which)
-
-    run.jitted, run.tables, run.mesh_ids, run.world = jitted, tables, mesh_ids, world
-    return run
-
-
-def rollout_many(scenes, qpos0, qvel0, controls, which, record,
-                 linesearch: str = "early") -> Rollout:  # fmt: skip
-    """`rollout` with impl "jax" of worlds of several scenes in one compiled program: world i
-    steps scenes[which[i]]. The scenes must be of one structure, the same robot and setup
-    with objects padded to one hull count (`objects.pad_hulls`, `scene.padded_scene_for`);
-    their objects' hulls and mass properties become per-world data (`_many_runner`), so a
-    sweep over objects traces and compiles once instead of once per object, and its worlds
-    fill one batch. States as `rollout` gives them (the same up to float32 rounding)."""
-    import jax.numpy as jnp
-
-    scenes = tuple(scenes)
+def rollout_tracer(scene: Scene, record, impl: str = "jax", linesearch: str = "early"):
+    """A function worlds -> the MJX rollout that `rollout(scene, ..., record, impl,
+    linesearch)` runs on that many worlds for record[-1] steps, traced but not compiled (a
+    jax `Lowered`; its `.compile()` is XLA's compile alone). Building the function puts
+    MJX's model on the device; calling it only traces, so the two can be timed apart.
+    impl "jax" or "warp"."""
+    check_impl(impl)
+    if impl == "c":
+        raise ValueError("rollout_tracer: impl c has nothing to trace")
     if linesearch not in LINESEARCHES:
         raise ValueError(f"linesearch must be one of {LINESEARCHES}, got {linesearch!r}")
-    m = scenes[0].model
-    qpos0 = np.asarray(qpos0, np.float64).reshape(-1, m.nq)
-    qvel0 = np.asarray(qvel0, np.float64).reshape(-1, m.nv)
-    controls = np.asarray(controls, np.float64)
-    which = np.asarray(which, np.int64).reshape(-1)
-    record = [int(r) for r in record]
-    if controls.shape != (len(qpos0), controls.shape[1], m.nu) or len(which) != len(qpos0):
-        raise ValueError(f"controls (N, T, {m.nu}) and which (N,) must match qpos0's N worlds")
-    if len(which) and (which.min() < 0 or which.max() >= len(scenes)):
-        raise ValueError(f"which: scene indices must lie in [0, {len(scenes)})")
-    if record != sorted(set(record)) or record[0] < 1 or record[-1] != controls.shape[1]:
-        raise ValueError(f"record steps {record} must increase from >= 1 to T")
-    if not scenes[0].config.physics.mjx_batch_hulls:
-        raise ValueError("rollout_many needs PhysicsConfig.mjx_batch_hulls")
-    run = _many_runner(scenes, tuple(record), linesearch)
-    f32 = jnp.float32
-    qpos, qvel, bad = run(jnp.asarray(qpos0, f32), jnp.asarray(qvel0, f32),
-                          jnp.asarray(controls, f32), jnp.asarray(which, jnp.int32))  # fmt: skip
-    return Rollout(np.asarray(qpos, np.float64), np.asarray(qvel, np.float64), np.asarray(bad))
+    record = tuple(int(r) for r in record)
+    run = _mjx_runner(scene, impl, record, linesearch)
+    return lambda worlds: run.lower(int(worlds), record[-1])
+
+
+def clear_rollout_cache() -> None:
+    """Forget the MJX rollouts built so far (traced functions and executables compiled ahead),
+    so that the next rollout of a scene traces it afresh; with `jax.clear_caches()` it also
+    compiles afresh."""
+    _mjx_runner.cache_clear()
 
 
 def precompile(jobs, impl: str = "jax", linesearch: str = "early",

@@ -20,7 +20,7 @@ Mesh-mesh groups, hfields and a model that is not a constant of the trace are le
 MJX. If MJX's private collision layout moves, MJX's own collision is used.
 
 `hull_data(mesh_ids, stacked)` goes one step further for scenes of one structure holding
-different objects (`engines.rollout_many`): inside it, the hulls' convex data come from
+different objects (`many_objects.rollout_many`): inside it, the hulls' convex data come from
 `stacked` (arrays of the traced world's object) instead of the model's constants, so one
 compiled step serves every object.
 """

@@ -33,8 +33,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.atomic import write_npz
+from jaxgrasp.errors import InputError
 from jaxgrasp.sim.config import PhysicsConfig
+from jaxgrasp.validate import check_cloud
 
 # MJX (mujoco/mjx/_src/collision_convex.py) searches every hull vertex for convex-convex
 # contacts; the MJX documentation's guidance is <= 32 vertices per hull for mesh-mesh pairs.
@@ -271,9 +273,7 @@ def _coacd_hulls(mesh: trimesh.Trimesh) -> list[np.ndarray]:
     )  # fmt: skip
     hulls = [np.asarray(_hull(v).vertices) for v, _ in parts]
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
-    np.savez(tmp, **{f"h{i}": h for i, h in enumerate(hulls)})
-    os.replace(tmp, path)
+    write_npz(path, **{f"h{i}": h for i, h in enumerate(hulls)})
     return hulls
 
 
@@ -349,7 +349,7 @@ def pad_hulls(obj: SimObject, count: int) -> SimObject:
 
     Several objects padded to one hull count have scenes of one structure (the same geoms,
     meshes and collision pairs), so MJX can step them in one compiled program with their
-    hulls and mass properties as per-world data (`engines.rollout_many`). A padding hull sits
+    hulls and mass properties as per-world data (`many_objects.rollout_many`). A padding hull sits
     at the point deepest inside the object's hulls (the vertex centroid of one hull, at
     least 4x its circumradius from that hull's faces), so nothing touches it unless it
     penetrates the object that deep; its mass is nothing (the body's inertia is the object's,

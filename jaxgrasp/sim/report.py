@@ -6,7 +6,7 @@ from collections import Counter
 
 import numpy as np
 
-from jaxgrasp.sim.trials import TrialsResult
+from jaxgrasp.sim.trial_loop import TrialsResult
 
 
 def _round(x, nd: int = 5):

@@ -9,7 +9,7 @@ Mount: Menagerie's kinova_gen3 README mounts the 2F-85's `base` body directly on
 bracelet_link at pos (0, 0, -0.06149039), quat (0, -1, 1, 0), without Robotiq's coupling (the
 Gen3's tool interface is built in). That quat is the base's whole orientation; the v4 base body
 carries its own quat (1, 0, 0, -1), so the attachment frame is quat_readme * base_quat^-1
-(= (0, 0, 1, 0)). The tool centre point (TCP) site is then put where DESIGN.md's grasp frame
+(= (0, 0, 1, 0)). The tool centre point (TCP) site is then put where docs/contracts.md's grasp frame
 has it: midway between the two pad boxes' centres of the open hand (read from the compiled
 model), x = approach (the base's z, palm to fingertips), y = closing direction (the base's x,
 pad to pad), z = x cross y.
@@ -372,7 +372,7 @@ def scene_for(name: str, cfg: SimConfig = DEFAULT_CONFIG) -> Scene:
 @functools.lru_cache(maxsize=16)
 def padded_scene_for(name: str, hulls: int, cfg: SimConfig = DEFAULT_CONFIG) -> Scene:
     """`scene_for(name)` with the object padded to `hulls` hulls (`objects.pad_hulls`): scenes
-    of one hull count share one structure, so `engines.rollout_many` steps them together."""
+    of one hull count share one structure, so `many_objects.rollout_many` steps them together."""
     from jaxgrasp.sim.objects import pad_hulls, sim_object
 
     return build_scene(pad_hulls(sim_object(name, cfg.physics), hulls), cfg)

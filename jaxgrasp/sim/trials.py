@@ -1,11 +1,11 @@
 """Grasp trials: reset (placement + settling), perception, and grasp execution.
 
-`execute_grasps(scene, object_qpos, grasps, valid, impl)` is the execution half on its own:
-grasps given in the world frame -> outcomes, for B trials x G grasps at once (IK batched in
-JAX; the rollout one mujoco.rollout call on threads for impl "c", one jitted vmap of a scan
-for "jax" / "warp"). `run_trials(name, trials, seed, ...)` is a whole trial: reset, the
-wrist camera's partial view, the pipeline's top grasps, execution. docs/sim_protocol.md
-describes the protocol.
+`random_placement` and `settle` are the reset; `execute_grasps(scene, object_qpos, grasps,
+valid, impl)` is the execution half: grasps given in the world frame -> outcomes, for B
+trials x G grasps at once (IK batched in JAX; the rollout one mujoco.rollout call on threads
+for impl "c", one jitted vmap of a scan for "jax" / "warp"). The whole trial loop (reset,
+the wrist camera's view, a perception step, execution) is `trial_loop`.
+docs/sim_protocol.md describes the protocol.
 
 The arm is not driven from the initial pose to each pre-grasp: it is put there (qpos set)
 once IK and the collision check pass, then every move (approach, lift, shake) runs on the
@@ -25,6 +25,7 @@ from jaxgrasp.data.scene import PlacementConfig, place_on_table
 from jaxgrasp.sim import engines
 from jaxgrasp.sim.arm import GraspPlan, initial_pose, plan_grasps
 from jaxgrasp.sim.config import check_impl
+from jaxgrasp.sim.many_objects import rollout_many
 from jaxgrasp.sim.outcomes import Outcomes, classify, measure_states
 from jaxgrasp.sim.phases import PHASES, grasp_controls, schedule
 from jaxgrasp.sim.scene import Scene
@@ -113,8 +114,8 @@ def feasible_grasps(scene: Scene, obj_qpos, grasps) -> tuple[np.ndarray, GraspPl
     the arm at the pre-grasp touches neither the table nor the object. (ok (N,), plan).
 
     A real system asks its planner for each ranked grasp and moves on to the next when none
-    is found; eval/table1.py does the same so that its precisions measure the grasps, not the
-    arm's reach (docs/sim_protocol.md).
+    is found; the trials and Table I do the same so that their precisions measure the
+    grasps, not the arm's reach (docs/sim_protocol.md).
     """
     grasps = np.asarray(grasps, np.float64).reshape(-1, 4, 4)
     if len(grasps) == 0:
@@ -223,7 +224,7 @@ def execute_many(jobs) -> list[Execution]:
     obj_qpos, grasps, valid, settle_invalid) tuples whose scenes are of one structure
     (objects padded to one hull count: `scene.padded_scene_for`). Every object's grasps are
     planned apart, then all their rows go through one MJX program in one batch
-    (`engines.rollout_many`), which a sweep over objects compiles once. Each Execution's
+    (`many_objects.rollout_many`), which a sweep over objects compiles once. Each Execution's
     "rollout" seconds are the shared rollout's."""
     preps = [_prepare(scene, o, g, v, "jax", b) for scene, o, g, v, b in jobs]
     if not preps:
@@ -234,7 +235,7 @@ def execute_many(jobs) -> list[Execution]:
     which = np.concatenate([np.full(len(p.rows), i) for i, p in enumerate(preps)])
     nv = preps[0].scene.model.nv
     t = time.perf_counter()
-    out = engines.rollout_many([p.scene for p in preps],
+    out = rollout_many([p.scene for p in preps],
                                np.concatenate([p.start_q for p in preps]),
                                np.zeros((len(which), nv)),
                                np.concatenate([p.ctrl for p in preps]), which, record)  # fmt: skip
@@ -257,110 +258,6 @@ def precompile_executions(jobs, impl: str = "jax") -> float:
                               impl)  # fmt: skip
 
 
-@dataclass(frozen=True)
-class TrialsResult:
-    """B trials x G grasps of one object. outcomes / plan: flattened (B * G,) rows, trial-major.
-    object_pose (B, 4, 4): the settled object; grasp_poses (B, G, 4, 4), widths, scores, valid
-    (B, G) from the perception; n_points (B,) seen; settle_invalid (B,); completion: what the
-    pipeline completed with (or why not); seconds per stage."""
-
-    name: str
-    seed: int
-    impl: str
-    scorer: str
-    object_pose: np.ndarray
-    grasp_poses: np.ndarray
-    widths: np.ndarray
-    scores: np.ndarray
-    valid: np.ndarray
-    n_points: np.ndarray
-    settle_invalid: np.ndarray
-    messages: list[str]
-    completion: str
-    outcomes: Outcomes
-    plan: GraspPlan
-    seconds: dict[str, float]
-
-
 def trial_rng(seed: int, trial: int) -> np.random.Generator:
     """The random generator of trial `trial` of run `seed` (placement, then sensor noise)."""
     return np.random.default_rng([int(seed), int(trial)])
-
-
-def _planner_pick(ok: np.ndarray, valid: np.ndarray, g: int) -> np.ndarray:
-    """(B, g) indices into the ranked candidates: the first g feasible ones, then (when too
-    few are) the best remaining valid ones, so every executed slot keeps its real cause."""
-    out = np.zeros((len(ok), g), np.int64)
-    for b in range(len(ok)):
-        order = [i for i in range(ok.shape[1]) if ok[b, i] and valid[b, i]]
-        order += [i for i in range(ok.shape[1]) if valid[b, i] and not ok[b, i]]
-        order += [i for i in range(ok.shape[1]) if not valid[b, i]]
-        out[b] = order[:g]
-    return out
-
-
-# Ranked candidates the planner skip looks through per trial (the pipeline's default top K).
-PLANNER_CANDIDATES = 15
-
-
-def run_trials(name: str, trials: int, seed: int = 0, scorer: str = "antipodal",
-               impl: str = "c", checkpoint=None, completion=True, config=None,
-               scorer_weights=None, planner_skip: bool = True) -> TrialsResult:  # fmt: skip
-    """Run `trials` trials of object `name`: reset, view, the pipeline's top grasps, execute.
-
-    checkpoint: a completion checkpoint folder (None: the shipped one if any); completion=False
-    grasps the partial cloud even when a checkpoint exists. planner_skip: as a real system
-    asking its motion planner for each ranked grasp, execute the first grasps_per_trial of
-    the pipeline's top 15 that `feasible_grasps` accepts (too few: the best others follow,
-    and fail with their cause); False executes the top grasps as ranked. The same arguments
-    give the same result (every draw comes from `trial_rng(seed, trial)`).
-    """
-    from jaxgrasp.sim.perception import grasps_of_view, load_completion, partial_view
-    from jaxgrasp.sim.scene import scene_for
-
-    check_impl(impl)
-    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
-        from jaxgrasp.errors import InputError
-
-        raise InputError(f"trials must be a positive integer, got {trials!r}")
-    timer = {}
-    t = time.perf_counter()
-    scene = scene_for(name) if config is None else scene_for(name, config)
-    model, completion_msg = load_completion(checkpoint) if completion else (None, "completion off")
-    G = scene.config.grasps_per_trial
-    rngs = [trial_rng(seed, i) for i in range(trials)]
-    placed = np.stack([random_placement(scene, r) for r in rngs])
-    timer["scene"] = time.perf_counter() - t
-    t = time.perf_counter()
-    obj7, settle_bad = settle(scene, placed, impl)
-    timer["settle"] = time.perf_counter() - t
-    t = time.perf_counter()
-    poses = object_pose(obj7)
-    views = []
-    num = max(G, PLANNER_CANDIDATES) if planner_skip else G
-    for i, rng in enumerate(rngs):
-        cloud, T_cam = partial_view(scene, poses[i], rng)
-        views.append(grasps_of_view(cloud, T_cam, num, scorer, model,
-                                    seed=int(rng.integers(2**31)),
-                                    scorer_weights=scorer_weights))  # fmt: skip
-    timer["perception"] = time.perf_counter() - t
-    valid = np.stack([v.valid for v in views])
-    grasps = np.stack([v.poses for v in views])
-    widths, scores = np.stack([v.widths for v in views]), np.stack([v.scores for v in views])
-    pick = np.tile(np.arange(G), (trials, 1))
-    if planner_skip:
-        t = time.perf_counter()
-        ok, _ = feasible_grasps(scene, np.repeat(obj7, num, axis=0), grasps.reshape(-1, 4, 4))
-        pick = _planner_pick(ok.reshape(trials, num), valid, G)
-        timer["planner"] = time.perf_counter() - t
-    take = lambda a: np.take_along_axis(a, pick.reshape(pick.shape + (1,) * (a.ndim - 2)), 1)
-    valid, grasps, widths, scores = take(valid), take(grasps), take(widths), take(scores)
-    ex = execute_grasps(scene, obj7, grasps, valid, impl, settle_invalid=settle_bad)
-    timer.update(ex.seconds)
-    return TrialsResult(
-        name=name, seed=int(seed), impl=impl, scorer=scorer, object_pose=poses,
-        grasp_poses=grasps, widths=widths, scores=scores, valid=valid,
-        n_points=np.array([len(v.cloud) for v in views]), settle_invalid=settle_bad,
-        messages=[v.message for v in views], completion=completion_msg, outcomes=ex.outcomes,
-        plan=ex.plan, seconds=timer,
-    )  # fmt: skip

@@ -10,7 +10,7 @@ import numpy as np
 from jaxgrasp.atomic import atomic_path
 
 
-def _figure_module():
+def figure_module():
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -19,7 +19,7 @@ def _figure_module():
     return plt
 
 
-def _equal_axes(ax, points: np.ndarray) -> None:
+def equal_axes(ax, points: np.ndarray) -> None:
     centre = (points.max(0) + points.min(0)) / 2
     half = (points.max(0) - points.min(0)).max() / 2 * 1.05
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre, strict=True):
@@ -48,7 +48,7 @@ def _two_sides(plt, figsize, points: np.ndarray, camera_position: np.ndarray, ti
     for i, (label, az) in enumerate((("camera side", azim), ("far side", azim + 180.0))):
         ax = fig.add_subplot(1, 2, i + 1, projection="3d")
         ax.view_init(elev=25, azim=az)
-        _equal_axes(ax, points)
+        equal_axes(ax, points)
         ax.set_title(label)
         panels.append((ax, i == 0))
     if title:
@@ -56,7 +56,7 @@ def _two_sides(plt, figsize, points: np.ndarray, camera_position: np.ndarray, ti
     return fig, panels
 
 
-def _save_and_close(plt, fig, path) -> Path:
+def save_and_close(plt, fig, path) -> Path:
     try:
         return save_figure(fig, path)
     finally:
@@ -73,7 +73,7 @@ def plot_partial_view(
     """Two panels, world frame (m): the ground-truth surface with the partial view over it,
     seen from the camera's side, and the same from the opposite side (what the camera misses).
     """
-    plt = _figure_module()
+    plt = figure_module()
     fig, panels = _two_sides(plt, (10, 4.8), complete, camera_position, title)
     for ax, camera_side in panels:
         # matplotlib has no depth test: draw the nearer cloud last
@@ -83,7 +83,7 @@ def plot_partial_view(
             ax.scatter(*pts.T, s=size, c=colour, label=label)
         if camera_side:
             ax.legend(loc="upper left", markerscale=8, fontsize=8)
-    return _save_and_close(plt, fig, path)
+    return save_and_close(plt, fig, path)
 
 
 # The colour scale of a std cloud saturates at this percentile of the predicted points' std:
@@ -109,10 +109,10 @@ def plot_uncertainty(
 ) -> Path:
     """The completed cloud coloured by per-point std (blue low, red high; colour bar in mm),
     from the camera's side and from the far side, as in the paper's figures."""
-    plt = _figure_module()
+    plt = figure_module()
     fig, panels = _two_sides(plt, (11, 4.8), points, camera_position, title)
     vmax = std_vmax(std, is_input)
     for ax, _ in panels:
         sc = ax.scatter(*points.T, s=0.6, c=std * 1e3, cmap="coolwarm", vmin=0.0, vmax=vmax)
     fig.colorbar(sc, ax=fig.axes, shrink=0.7, label="MC dropout std [mm]")
-    return _save_and_close(plt, fig, path)
+    return save_and_close(plt, fig, path)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxgrasp.viz.clouds import _equal_axes, _figure_module, _save_and_close
+from jaxgrasp.viz.clouds import equal_axes, figure_module, save_and_close
 
 
 def gripper_lines(pose: np.ndarray, contact_points: np.ndarray, palm_back: float) -> list:
@@ -39,7 +39,7 @@ def plot_grasps(
     """Two panels: the `top` grasps by the scorer's S (before rescoring) and by S' (after),
     drawn as gripper wireframes coloured by rank (rank 1 darkest) over the cloud (grey, or
     coloured by std in mm when given)."""
-    plt = _figure_module()
+    plt = figure_module()
     from matplotlib import cm
 
     fig = plt.figure(figsize=(11, 5))
@@ -54,7 +54,7 @@ def plot_grasps(
         for g in np.argsort(ranks)[:top]:
             for line in gripper_lines(result.poses[g], result.contact_points[g], 0.04):
                 ax.plot(*line.T, color=colours[ranks[g]], lw=2)
-        _equal_axes(ax, points)
+        equal_axes(ax, points)
         ax.view_init(elev=30, azim=-60)
         ax.set_title(label)
     handles = [plt.Line2D([], [], color=c, lw=2, label=f"rank {r + 1}") for r, c in
@@ -62,4 +62,4 @@ def plot_grasps(
     fig.legend(handles=handles, loc="lower center", ncol=top, fontsize=8)
     if title:
         fig.suptitle(title)
-    return _save_and_close(plt, fig, path)
+    return save_and_close(plt, fig, path)

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.viz.clouds import _equal_axes, std_vmax
+from jaxgrasp.viz.clouds import equal_axes, std_vmax
 from jaxgrasp.viz.grasps import gripper_lines
 
 BACKENDS = ("auto", "plotly", "matplotlib")
@@ -210,7 +210,7 @@ def add_cloud(
         )
         if colorbar:
             fig.colorbar(sc, ax=ax, shrink=0.6, label=value_label)
-    _equal_axes(ax, p)  # `finish` sets them over every cloud of the panel
+    equal_axes(ax, p)  # `finish` sets them over every cloud of the panel
     return fig
 
 
@@ -277,7 +277,7 @@ def add_grippers(
 def _finish_mpl(fig, clouds: Sequence[np.ndarray], eye=None, legend: bool = True):
     allp = np.concatenate([np.asarray(c, np.float32).reshape(-1, 3) for c in clouds])
     for ax in _mpl_axes(fig):
-        _equal_axes(ax, allp)
+        equal_axes(ax, allp)
         if eye is not None:
             d = np.asarray(eye, np.float64) - allp.mean(0)
             ax.view_init(

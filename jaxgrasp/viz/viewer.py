@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp.errors import InputError
+from jaxgrasp.grasp.detect import GraspResult
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85
-from jaxgrasp.grasp.pipeline import GraspResult
 from jaxgrasp.viz import viewer_data as vd
 from jaxgrasp.viz.viewer_data import ViewerGrasps
 
@@ -289,7 +289,7 @@ def serve(
 
     completion: a completion file's path or its arrays (`completion_io.load_completion`).
     grasps: a Grasp JSON path, a GraspResult or ViewerGrasps, or None: `num_candidates`
-    grasps found on the completion by `scorer` (`pipeline.detect_grasps`; `support_plane`
+    grasps found on the completion by `scorer` (`detect.detect_grasps`; `support_plane`
     as there, in the file's frame). w_u: initial W_u (None: the grasps', else the paper's
     for the scorer). top: grasps drawn at first. up: the scene's up axis ("+z" for the
     world frame of jaxgrasp data, "-y" for a camera frame). port 0 picks a free one (a

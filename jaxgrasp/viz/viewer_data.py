@@ -14,15 +14,12 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp.errors import InputError, check_cloud
+from jaxgrasp.errors import InputError
+from jaxgrasp.grasp.checks import check_grasps
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, HandGeometry
-from jaxgrasp.grasp.rescore import (
-    RescoreResult,
-    check_grasps,
-    check_nonnegative,
-    default_w_u,
-    rescore_arrays,
-)
+from jaxgrasp.grasp.rescore import RescoreResult, rescore_arrays
+from jaxgrasp.grasp.scorers import default_w_u
+from jaxgrasp.validate import check_cloud, check_nonnegative
 from jaxgrasp.viz.grasps import gripper_lines
 
 # Candidates kept for live re-ranking: more than the paper's 15, so that a large W_u can pull
@@ -42,8 +39,9 @@ UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 class ViewerGrasps:
     """G candidate grasps for live re-ranking, in the completion's frame (meters).
 
-    poses (G, 4, 4) T_frame_grasp (DESIGN.md grasp frame); widths (G,) m; scores (G,) the
-    scorer's raw S; contact_points (G, 8, 3); scorer: its name; w_u: the initial W_u.
+    poses (G, 4, 4) T_frame_grasp (docs/contracts.md, the grasp frame); widths (G,) m;
+    scores (G,) the scorer's raw S; contact_points (G, 8, 3); scorer: its name; w_u: the
+    initial W_u.
     """
 
     poses: np.ndarray
@@ -68,7 +66,7 @@ def read_completion(path: str | os.PathLike) -> dict:
 
 
 def check_completion(data: dict, source: str = "completion") -> dict:
-    """The arrays the viewer needs from a completion file's arrays (DESIGN.md format).
+    """The arrays the viewer needs from a completion file's arrays (docs/contracts.md).
 
     Returns points (N, 3) float32, std (N,) float32 m, is_input (N,) bool, partial (M, 3)
     float32 (the file's, else the input points), samples (T, N, 3) float16 or None.
@@ -110,35 +108,11 @@ def _numeric(x, name: str, dtype=np.float32) -> np.ndarray:
         raise InputError(f"{name}: not a numeric array ({e})") from None
 
 
-def object_completion(
-    name: str, seed: int = 0, passes: int = 60, checkpoint: str | os.PathLike | None = None
-) -> dict:
-    """Completion-file arrays of one object, as `jaxgrasp demo` makes them: a partial view in
-    the world frame of `jaxgrasp.data` (z up, table top z = 0), `passes` MC dropout passes
-    of the checkpoint (default the shipped one), samples kept."""
-    import jax
-
-    from jaxgrasp.completion_io import completion_arrays
-    from jaxgrasp.data.objects import object_spec
-    from jaxgrasp.data.shards import object_view
-    from jaxgrasp.models import complete, default_checkpoint_dir, load_checkpoint
-
-    if not isinstance(passes, int) or passes < 1:
-        raise InputError(f"MC passes: expected a positive integer, got {passes!r}")
-    object_spec(name)  # an unknown name fails before the checkpoint loads
-    model, _, info = load_checkpoint(Path(checkpoint) if checkpoint else default_checkpoint_dir())
-    view = object_view(name, seed)
-    partial = np.asarray(view.partial_world, np.float32)
-    result = complete(model, partial, jax.random.key(seed), num_samples=passes,
-                      return_samples=True)  # fmt: skip
-    return completion_arrays(result, seed, passes, info)
-
-
 # ---------------------------------------------------------------------------- grasps
 
 
 def grasps_from_result(result) -> ViewerGrasps:
-    """The candidates of a `pipeline.GraspResult` (its raw scores S, not S')."""
+    """The candidates of a `detect.GraspResult` (its raw scores S, not S')."""
     w = float(result.w_u) if result.w_u > 0 else default_w_u(result.scorer)
     return ViewerGrasps(
         poses=np.asarray(result.poses, np.float32),
@@ -221,12 +195,13 @@ def find_candidates(
     support_plane=None,
     scorer_weights=None,
 ) -> ViewerGrasps:
-    """The `num` best grasps of the cloud by the scorer's S (`pipeline.detect_grasps`;
-    gpd/pointnet with their shipped weights unless `scorer_weights`), in its frame."""
-    from jaxgrasp.grasp.pipeline import detect_grasps
+    """The `num` best grasps of the cloud by the scorer's S (`detect.detect_grasps`;
+    gpd/pointnet with their shipped weights unless `scorer_weights`, a file or a loaded
+    model), in its frame."""
+    from jaxgrasp.grasp.detect import DetectConfig, detect_grasps
 
-    result = detect_grasps(points, std, scorer=scorer, num=num, w_u=w_u, seed=seed,
-                           scorer_weights=scorer_weights, support_plane=support_plane)  # fmt: skip
+    config = DetectConfig(scorer=scorer, num=num, w_u=w_u, support_plane=support_plane)
+    result = detect_grasps(points, std, config, key=seed, scorer_model=scorer_weights)
     return grasps_from_result(result)
 
 

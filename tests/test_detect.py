@@ -1,8 +1,9 @@
-"""detect_grasps (candidates -> scorer -> top K -> Algorithm 1), the Grasp JSON and
+"""detect_grasps (candidates -> scorer -> top K -> Algorithm 1), perceive, the Grasp JSON and
 `jaxgrasp grasp`, on box clouds sampled from trimesh boxes (meters)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,12 +11,16 @@ import pytest
 import trimesh
 
 from jaxgrasp.cli import main
-from jaxgrasp.grasp import pipeline as P
+from jaxgrasp.errors import InputError
+from jaxgrasp.grasp import detect as D
+from jaxgrasp.grasp import scorers
 from jaxgrasp.grasp.candidates import CandidateConfig
-from jaxgrasp.grasp.grasp_json import GRASP_FIELDS, read_grasp_input, to_json
+from jaxgrasp.grasp.detect import DetectConfig, detect_grasps
+from jaxgrasp.grasp.grasp_json import GRASP_FIELDS, to_json
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, contact_points
 from jaxgrasp.grasp.robust import support_quality
-from jaxgrasp.models import get_config
+from jaxgrasp.models import get_config, load_checkpoint
+from jaxgrasp.perception import PerceiveConfig, perceive
 
 N = 2048  # every cloud has this many points: one compiled shape
 CFG = CandidateConfig(num_samples=64)
@@ -23,6 +28,7 @@ SMALL = ["--candidate-samples", str(CFG.num_samples)]
 BOX = (0.2, 0.05, 0.06)  # long along x: grasps across y or z on either half
 HIGH_STD = 0.02  # m, on the x > 0 half; the x < 0 half is exactly known (std 0)
 NUM = 30
+BOX_CONFIG = DetectConfig(num=NUM, candidates=CFG)
 
 
 def box_points(extents, seed=0):
@@ -40,8 +46,8 @@ def box():
 @pytest.fixture(scope="module")
 def results(box):
     pts, std = box
-    with_std = P.detect_grasps(pts, std, num=NUM, candidate_config=CFG, seed=1)
-    plain = P.detect_grasps(pts, None, num=NUM, candidate_config=CFG, seed=1)
+    with_std = detect_grasps(pts, std, BOX_CONFIG, key=1)
+    plain = detect_grasps(pts, None, BOX_CONFIG, key=1)
     return with_std, plain
 
 
@@ -119,14 +125,14 @@ def test_algorithm_1_prefers_the_known_half(box, results):
 def test_mean_reduction_and_no_uncertainty(box, results):
     pts, std = box
     res, _ = results
-    mean = P.detect_grasps(pts, std, num=NUM, candidate_config=CFG, seed=1, reduction="mean")
+    mean = detect_grasps(pts, std, dataclasses.replace(BOX_CONFIG, reduction="mean"), key=1)
     np.testing.assert_allclose(
         mean.scores_uncertainty, mean.scores - 0.1 * mean.std_mean, rtol=1e-6
     )
     np.testing.assert_allclose(
         mean.std_mean * np.maximum(mean.n_cropped, 1), mean.std_sum, rtol=1e-5
     )
-    off = P.detect_grasps(pts, std, num=NUM, candidate_config=CFG, seed=1, uncertainty=False)
+    off = detect_grasps(pts, std, dataclasses.replace(BOX_CONFIG, uncertainty=False), key=1)
     assert off.w_u == 0.0
     np.testing.assert_array_equal(off.scores_uncertainty, off.scores)
     assert np.any(off.std_sum > 0)  # still measured, just not applied
@@ -135,13 +141,13 @@ def test_mean_reduction_and_no_uncertainty(box, results):
 def test_robust_score_over_samples(box, results):
     pts, std = box
     same = np.broadcast_to(pts, (3, N, 3))
-    res = P.detect_grasps(pts, std, num=NUM, candidate_config=CFG, seed=1, samples=same)
+    res = detect_grasps(pts, std, BOX_CONFIG, key=1, samples=same)
     ref = np.asarray(support_quality(pts, res.contact_points))
     np.testing.assert_allclose(res.robust_std, 0.0, atol=1e-7)
     np.testing.assert_allclose(res.robust_score, ref, atol=1e-6)
     rng = np.random.default_rng(0)
     noisy = pts + rng.normal(0, 0.004, (3, N, 3)).astype(np.float32) * (std > 0)[None, :, None]
-    res = P.detect_grasps(pts, std, num=NUM, candidate_config=CFG, seed=1, samples=noisy)
+    res = detect_grasps(pts, std, BOX_CONFIG, key=1, samples=noisy)
     assert np.all(res.robust_score <= res.robust_mean + 1e-7) and np.any(res.robust_std > 0)
     assert sorted(res.robust_rank) == list(range(len(res)))
 
@@ -212,22 +218,31 @@ def test_cli_zero_candidates_says_why(files, capsys):
     assert "no grasp found" in captured.err and "aperture" in captured.err
 
 
-def test_cli_completes_a_raw_cloud_first(box, files, tiny_checkpoint, capsys):
+def test_perceive_completes_then_detects(box, files, tiny_checkpoint, capsys):
+    """perceive: the MC completion of a partial cloud (input points known exactly), then its
+    grasps rescored by the std; the command line's --complete gives the same grasps."""
     pts, _ = box
     partial = files / "partial.npy"
     np.save(partial, pts[pts[:, 1] < 0][:600])  # the half facing a camera at -y
-    points, std = read_grasp_input(partial, complete=True, checkpoint=tiny_checkpoint,
-                                   num_passes=3)  # fmt: skip
-    n_in = get_config("tiny").num_input
-    n = get_config("tiny").num_dense
-    assert points.shape == (n, 3) and std.shape == (n,)
-    assert np.all(std[-n_in:] == 0) and np.all(std[:-n_in] > 0)  # input points are known
+    model, _, _ = load_checkpoint(tiny_checkpoint)
+    config = PerceiveConfig(num_samples=3, detect=DetectConfig(uncertainty=True, candidates=CFG))
+    seen = perceive(np.load(partial), model, 0, config)
+    n_in, n = get_config("tiny").num_input, get_config("tiny").num_dense
+    assert seen.points.shape == (n, 3) and seen.std.shape == (n,)
+    assert np.all(seen.std[-n_in:] == 0) and np.all(seen.std[:-n_in] > 0)  # inputs are known
+    assert seen.grasps.w_u == pytest.approx(0.1) and set(seen.seconds) == {"completion", "grasps"}
     rc = main(["grasp", str(partial), "--complete", "--checkpoint", str(tiny_checkpoint),
                "--num-samples", "3", "--uncertainty", "--json", *SMALL])  # fmt: skip
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc) == {"grasps", "filters"}
-    assert all(g["w_u"] == pytest.approx(0.1) for g in doc["grasps"])
+    assert doc == to_json(seen.grasps)
+    # one deterministic pass: no std, so no rescoring
+    det = perceive(np.load(partial), model, 0, dataclasses.replace(config, dropout=False,
+                                                                   num_samples=1))
+    assert det.std is None and det.grasps.w_u == 0.0
+    # a completion made before is reused as it is
+    again = perceive(np.load(partial), None, 0, config, completion=seen.completion)
+    np.testing.assert_array_equal(again.grasps.poses, seen.grasps.poses)
 
 
 @pytest.mark.parametrize(
@@ -241,14 +256,15 @@ def test_cli_completes_a_raw_cloud_first(box, files, tiny_checkpoint, capsys):
     ],
 )
 def test_cli_bad_input_is_exit_2(files, argv, words, capsys, monkeypatch, tmp_path):
-    monkeypatch.setitem(P.DEFAULT_WEIGHTS, "gpd", tmp_path / "no_gpd" / "dense_weights.npz")
+    missing = dataclasses.replace(scorers.SCORERS["gpd"], weights=tmp_path / "no_gpd" / "dense.npz")
+    monkeypatch.setitem(scorers._REGISTRY, "gpd", missing)
     out = tmp_path / "g.json"
     rc = main(["grasp", str(files / "cloud.npy"), "--out", str(out), *SMALL, *argv])
     err = capsys.readouterr().err
     assert rc == 2 and words in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
     if argv == ["--scorer", "gpd"]:
-        assert str(tmp_path / "no_gpd" / "dense_weights.npz") in err
+        assert str(tmp_path / "no_gpd" / "dense.npz") in err
 
 
 def test_learned_scorers_use_their_weights(box, gpd_root, pointnetgpd_root, tmp_path):
@@ -261,16 +277,18 @@ def test_learned_scorers_use_their_weights(box, gpd_root, pointnetgpd_root, tmp_
     runs = []
     for seed in (1, 2):
         save_dense_weights(GPDLeNet(nnx.Rngs(seed)), tmp_path / f"dense{seed}.npz")
-        runs.append(P.detect_grasps(pts, std, scorer="gpd", candidate_config=small,
-                                    scorer_weights=tmp_path / f"dense{seed}.npz"))  # fmt: skip
+        config = DetectConfig(scorer="gpd", candidates=small,
+                              scorer_weights=tmp_path / f"dense{seed}.npz")
+        runs.append(detect_grasps(pts, std, config))
     a, b = runs
     assert len(a) > 0 and a.w_u == pytest.approx(1e5) and np.all(np.isfinite(a.scores))
     np.testing.assert_array_equal(np.sort(a.candidate_index), np.sort(b.candidate_index))
     assert not np.allclose(np.sort(a.scores), np.sort(b.scores))  # the weights decide
-    pn = P.detect_grasps(pts, std, scorer="pointnet", candidate_config=small,
-                         scorer_weights=pointnetgpd_root / "reference_weights.npz")  # fmt: skip
+    pn = detect_grasps(pts, std, DetectConfig(scorer="pointnet", candidates=small,
+                                              scorer_weights=pointnetgpd_root
+                                              / "reference_weights.npz"))  # fmt: skip
     assert len(pn) > 0 and np.all((pn.scores >= 0) & (pn.scores <= 1))
-    assert P.POINTNET_FILTER in pn.filters and pn.w_u == pytest.approx(0.1)
+    assert scorers.POINTNET_FILTER in pn.filters and pn.w_u == pytest.approx(0.1)
 
 
 def test_support_plane_removes_hands_that_reach_below_the_table(box, results):
@@ -280,12 +298,12 @@ def test_support_plane_removes_hands_that_reach_below_the_table(box, results):
     there."""
     pts, std = box
     plain = results[0]
-    res = P.detect_grasps(
-        pts, std, num=NUM, candidate_config=CFG, seed=1, support_plane=(0.0, 0.0, 2.0, 0.06)
-    )  # z >= -0.03, unnormalised
-    assert res.filters[P.TABLE_FILTER] > 0 and res.num_valid < plain.num_valid
-    assert plain.num_valid - res.num_valid == res.filters[P.TABLE_FILTER]
-    corners = P.hand_box_corners(ROBOTIQ_2F85)
+    res = detect_grasps(pts, std, dataclasses.replace(BOX_CONFIG, support_plane=(0.0, 0.0, 2.0,
+                                                                        0.06)), key=1)  # fmt: skip
+    # z >= -0.03, unnormalised
+    assert res.filters[D.TABLE_FILTER] > 0 and res.num_valid < plain.num_valid
+    assert plain.num_valid - res.num_valid == res.filters[D.TABLE_FILTER]
+    corners = D.hand_box_corners(ROBOTIQ_2F85)
     for pose in res.poses:
         world = corners @ pose[:3, :3].T.astype(np.float64) + pose[:3, 3]
         assert world[:, 2].min() >= -0.03 - 1e-6
@@ -296,35 +314,30 @@ def test_support_plane_removes_hands_that_reach_below_the_table(box, results):
     R = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
     t = np.array([0.5, -0.2, 0.1])
     n = R @ np.array([0.0, 0.0, 1.0])
-    moved = P.detect_grasps(
-        pts @ R.T + t,
-        std,
-        num=NUM,
-        candidate_config=CFG,
-        seed=1,
-        support_plane=(*n, -(n @ (R @ np.array([0, 0, -0.03]) + t))),
-    )
+    plane = (*n, -(n @ (R @ np.array([0, 0, -0.03]) + t)))
+    moved = detect_grasps(pts @ R.T + t, std, dataclasses.replace(BOX_CONFIG, support_plane=plane),
+                          key=1)
     # The candidate search itself is equivariant only up to float32 (PCA frames, the hand
     # search's comparisons), so hands near the plane's edge can fall either side: 31 against
     # 37 with the releases of 2026-12-18, within 10% before. The geometry below is exact.
-    assert moved.filters[P.TABLE_FILTER] > 0
+    assert moved.filters[D.TABLE_FILTER] > 0
     assert (
-        abs(moved.filters[P.TABLE_FILTER] - res.filters[P.TABLE_FILTER])
-        <= 0.25 * res.filters[P.TABLE_FILTER]
+        abs(moved.filters[D.TABLE_FILTER] - res.filters[D.TABLE_FILTER])
+        <= 0.25 * res.filters[D.TABLE_FILTER]
     )
     d = -(n @ (R @ np.array([0, 0, -0.03]) + t))
     for pose in moved.poses:
         world = corners @ pose[:3, :3].T.astype(np.float64) + pose[:3, 3]
         assert (world @ n + d).min() >= -1e-5
-    with pytest.raises(P.InputError, match="support_plane"):
-        P.detect_grasps(pts, std, support_plane=(0, 0, 0, 1))
+    with pytest.raises(InputError, match="support_plane"):
+        DetectConfig(support_plane=(0, 0, 0, 1))
 
 
 def test_candidate_bucket_pads_little_on_cpu():
     """Scored candidates are padded to at most 19% more (+ one step of 16) on a CPU."""
     import jax
 
-    from jaxgrasp.grasp.pipeline import candidate_bucket
+    from jaxgrasp.grasp.buckets import candidate_bucket
 
     assert jax.default_backend() == "cpu"
     sizes = [candidate_bucket(n) for n in range(1, 5000)]

@@ -27,8 +27,8 @@ import optax
 from flax import nnx
 
 from jaxgrasp.grasp.gpd_net import GPDLeNet, dense_filter, load_gpd_conv_weights
-from jaxgrasp.grasp.grasp_set import _pad
 from jaxgrasp.grasp.pointnet import PointNetGPD
+from jaxgrasp.scorer_training.grasp_set import pad_to
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ def pointnet_probs(model: PointNetGPD, crops, batch: int = 64) -> np.ndarray:
             _pointnet_probs(
                 graphdef,
                 state,
-                jnp.asarray(_pad(np.asarray(crops[i : i + batch], np.float32), batch)[0]),
+                jnp.asarray(pad_to(np.asarray(crops[i : i + batch], np.float32), batch)[0]),
             )
         )[: len(crops[i : i + batch])]
         for i in range(0, len(crops), batch)

@@ -2,7 +2,7 @@
 
 Grasp candidates are found on a partial (or complete) cloud; their labels come from the object's
 whole mesh, posed in the same frame. Both rules start from one ray cast per finger: the open
-hand (inner finger faces at y = -+gap/2 about the TCP, in the grasp frame of DESIGN.md) closes
+hand (inner finger faces at y = -+gap/2 about the TCP, in docs/contracts.md's grasp frame) closes
 its fingers along the closing direction y, and every finger casts a grid of rays over its pad
 (x in [-pad/2, pad/2] along the approach, z in [-hand_height, hand_height], the hand's height
 band) toward the other finger. The first triangle each ray meets within the gap is where the

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from jaxgrasp.grasp.gpd_net import GPDLeNet
-from jaxgrasp.grasp.grasp_set import data_summary
 from jaxgrasp.grasp.pointnet import MIN_REGION_POINTS, PointNetGPD
-from jaxgrasp.grasp.train_scorers import gpd_dense_scores, pointnet_probs
+from jaxgrasp.scorer_training.grasp_set import data_summary
+from jaxgrasp.scorer_training.train import gpd_dense_scores, pointnet_probs
 
 # ---------------------------------------------------------------------------------- evaluation
 

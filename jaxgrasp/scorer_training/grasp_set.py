@@ -28,18 +28,19 @@ from flax import nnx
 
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.candidates import CandidateConfig, estimate_cloud_normals, grasp_candidates
-from jaxgrasp.grasp.gpd_image import ImageGeometry, gpd_shadow, grasp_image
+from jaxgrasp.grasp.gpd_image import ImageGeometry, grasp_image
+from jaxgrasp.grasp.gpd_images import gpd_shadow
 from jaxgrasp.grasp.gpd_net import GPDLeNet, load_gpd_conv_weights
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, HandGeometry, closing_region
-from jaxgrasp.grasp.labels import LabelConfig, label_grasps
 from jaxgrasp.grasp.pointnet import (
     MIN_REGION_POINTS,
     N_POINTS,
     POINTNETGPD_REGION,
     crop_to_grippers,
 )
+from jaxgrasp.scorer_training.labels import LabelConfig, label_grasps
 
-PARTIAL_POINTS = 2048  # the completion network's input (DESIGN.md: 2048 in)
+PARTIAL_POINTS = 2048  # the completion network's input (2048 points in)
 COMPLETE_POINTS = 8192  # its output (8192 out)
 GPD_IMAGE = ImageGeometry()  # GPD's 15-channel image volume
 # Padded sizes of the per-grasp point sets of `gpd_images` (few distinct compiled shapes).
@@ -80,7 +81,8 @@ def _bucket(n: int) -> int:
     return next((b for b in _BUCKETS if b >= n), n)
 
 
-def _pad(a: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+def pad_to(a: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """`a` zero-padded along its first axis to `size` rows, and which rows are real (size,)."""
     out = np.zeros((size,) + a.shape[1:], a.dtype)
     out[: len(a)] = a
     return out, np.arange(size) < len(a)
@@ -138,7 +140,7 @@ def gpd_images(points, normals, shadow, cands, idx, geom: ImageGeometry = GPD_IM
     size = geom.image_size
     out = np.zeros((len(idx), size, size, geom.num_channels), np.uint8)
     for i in range(0, len(idx), chunk):
-        h = [_pad(a[i : i + chunk], chunk)[0] for a in hands]
+        h = [pad_to(a[i : i + chunk], chunk)[0] for a in hands]
         real = (np.arange(chunk) < len(idx) - i)[:, None]  # padding rows see nothing
         near = np.sum((pts[None] - h[1][:, None]) ** 2, axis=-1) <= geom.shadow_length**2
         keep = real & near & _in_volume(pts, *h, geom, margin=1e-3)
@@ -159,7 +161,7 @@ def gpd_features(model: GPDLeNet, images, batch: int = 64) -> np.ndarray:
     n = len(images)
     feats = np.zeros((n, 7200), np.float32)
     for i in range(0, n, batch):
-        chunk, _ = _pad(np.asarray(images[i : i + batch]), batch)
+        chunk, _ = pad_to(np.asarray(images[i : i + batch]), batch)
         feats[i : i + batch] = np.asarray(_conv_features(model, chunk))[: min(batch, n - i)]
     return feats
 

@@ -1,0 +1,261 @@
+"""GPD's grasp images of many hands at once, and the shadow points they share.
+
+`hand_images` is what detection calls: each hand's image from the points inside its own
+image volume only (the same bits as `grasp_images` over the whole cloud), hands chunked by
+how many points their volume holds so that a few compiled programs serve any number of
+hands and views. `gpd_shadow` is GPD's occluded-space sampling. One image: `gpd_image`.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, UInt8
+
+from jaxgrasp.errors import InputError
+from jaxgrasp.grasp.gpd_image import (
+    DEFAULT_GEOMETRY,
+    ImageGeometry,
+    compact_to_volume,
+    cropped_unit,
+    geometry_dtype,
+    grasp_image,
+    interleave,
+    point_channels,
+    shadow_channels,
+)
+from jaxgrasp.grasp.gpd_pixels import NUM_PROJECTIONS, SHADOW_MEANS, resolve_order
+
+# GPD's shadow voxel size, HandSet::calculateShadow (m).
+SHADOW_VOXEL_SIZE = 0.003
+
+# Std of the per-voxel jitter as a fraction of the voxel size, HandSet::shadowVoxelsToPoints.
+SHADOW_JITTER = 0.3
+
+@partial(jax.jit, static_argnames=("geom", "batch_size"))
+def volume_counts(
+    points: Float[ArrayLike, "p 3"],
+    mask: Bool[ArrayLike, " p"],
+    shadow: Float[ArrayLike, "s 3"],
+    shadow_mask: Bool[ArrayLike, " s"],
+    rots: Float[ArrayLike, "g 3 3"],
+    samples: Float[ArrayLike, "g 3"],
+    bottoms: Float[ArrayLike, " g"],
+    centers: Float[ArrayLike, " g"],
+    geom: ImageGeometry = DEFAULT_GEOMETRY,
+    batch_size: int = 64,
+) -> tuple[Int[Array, " g"], Int[Array, " g"]]:
+    """Points and shadow points inside each grasp's image volume, (G,) each: the sizes to
+    pass to `grasp_images` as max_points / max_shadow (their maximum, or a bucket above)."""
+    points, rots = jnp.asarray(points), jnp.asarray(rots)
+    real = geometry_dtype(points, rots)
+
+    def one(hand):
+        _, ip = cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)
+        _, is_ = cropped_unit(jnp.asarray(shadow), jnp.asarray(shadow_mask, bool), *hand, geom,
+                               real)  # fmt: skip
+        return jnp.sum(ip, dtype=jnp.int32), jnp.sum(is_, dtype=jnp.int32)
+
+    hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
+    return jax.lax.map(one, hands, batch_size=batch_size)
+
+@partial(
+    jax.jit,
+    static_argnames=("geom", "batch_size", "max_points", "max_shadow", "order", "shadow_mean"),
+)
+def grasp_images(
+    points: Float[ArrayLike, "p 3"],
+    normals: Float[ArrayLike, "p 3"],
+    mask: Bool[ArrayLike, " p"],
+    shadow: Float[ArrayLike, "s 3"],
+    shadow_mask: Bool[ArrayLike, " s"],
+    rots: Float[ArrayLike, "g 3 3"],
+    samples: Float[ArrayLike, "g 3"],
+    bottoms: Float[ArrayLike, " g"],
+    centers: Float[ArrayLike, " g"],
+    geom: ImageGeometry = DEFAULT_GEOMETRY,
+    batch_size: int | None = None,
+    max_points: int | None = None,
+    max_shadow: int | None = None,
+    order: str | None = None,
+    shadow_mean: str = "sum",
+) -> UInt8[Array, "g size size 15"]:
+    """`grasp_image` for G grasps sharing one neighbourhood and shadow (GPD's HandSet).
+
+    Grasps go `batch_size` at a time through one vmap (lax.map), None = all at once; a
+    smaller batch bounds memory (about 40 bytes per point or shadow point per grasp).
+    max_points / max_shadow: first compact each grasp's points (shadow points) to those
+    inside its image volume, in their order, padded to this many: the same images when no
+    grasp has more inside (`volume_counts`), and the sorts and gathers then run over the
+    volume's few hundred points, not the whole cloud. None: every point, as given.
+    order, shadow_mean: see `grasp_image` (order: same images either way).
+    """
+    order = resolve_order(order)
+    rots = jnp.asarray(rots)
+    points, normals = jnp.asarray(points), jnp.asarray(normals)
+    mask, shadow = jnp.asarray(mask, bool), jnp.asarray(shadow)
+    shadow_mask = jnp.asarray(shadow_mask, bool)
+    real = geometry_dtype(points, rots)
+    if batch_size is None:
+        batch_size = max(rots.shape[0], 1)
+
+    def one(hand):
+        pts, nrm, m, sh, shm = points, normals, mask, shadow, shadow_mask
+        if max_points is not None:
+            pts, nrm, m = compact_to_volume(pts, nrm, m, hand, geom, real, max_points)
+        if max_shadow is not None:
+            sh, _, shm = compact_to_volume(sh, None, shm, hand, geom, real, max_shadow)
+        return grasp_image(pts, nrm, m, sh, shm, *hand, geom, order, shadow_mean)
+
+    hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
+    return jax.lax.map(one, hands, batch_size=batch_size)
+
+def quarter_octave(n: int, step: int = 64, minimum: int = 256) -> int:
+    """n rounded up to a quarter-octave size (2^(k/4), then to a multiple of `step`), at
+    least `minimum`: at most 19% padding, and a few compiled sizes per octave, so that
+    clouds and hands of any size reuse a handful of compiled programs."""
+    n = max(int(n), minimum)
+    size = 2.0 ** (np.ceil(4 * np.log2(n) - 1e-9) / 4)
+    return max(int(step * -(-int(np.ceil(size)) // step)), n)
+
+# Hands per compiled call of `hand_images`: a fixed size, so that the compiled programs
+# depend on the cloud's and the volume's sizes only, never on how many hands come. On a
+# 2-core CPU, three mug views' first calls took 49.4 s with 512 (67.7 s with 4 groups of
+# each call's own size), warm calls 13.6 s (14.0 s); 256 gave 57.5 s and 13.0 s. On the
+# complete 8192-point mug (bench/grasp.py) 512 compiles in 9.8 s (15.8 s) but scores its
+# 1539 hands in 3.15 s (2.89 s): coarser chunks pad more.
+HAND_CHUNK = 512
+
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_points", "order", "real"))
+def point_channel_images(points, normals, mask, rots, samples, bottoms, centers, geom, batch_size,
+                  max_points, order, real):  # fmt: skip
+    def one(hand):
+        pts, nrm, m = compact_to_volume(points, normals, mask, hand, geom, real, max_points)
+        return point_channels(pts, nrm, m, hand, geom, real, order)
+
+    return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
+
+@partial(
+    jax.jit,
+    static_argnames=("geom", "batch_size", "max_shadow", "order", "shadow_mean", "real"),
+)
+def shadow_channel_images(shadow, shadow_mask, rots, samples, bottoms, centers, geom, batch_size,
+                   max_shadow, order, shadow_mean, real):  # fmt: skip
+    def one(hand):
+        sh, _, shm = compact_to_volume(shadow, None, shadow_mask, hand, geom, real, max_shadow)
+        return shadow_channels(sh, shm, hand, geom, real, order, shadow_mean)
+
+    return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
+
+def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int) -> Array:
+    """fn(hands_of_chunk, size) over the hands sorted by `counts`, largest first, `chunk`
+    at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`,
+    at most `limit`); the outputs back in the hands' order. The last chunk, the one of the
+    fewest points, holds the rest, padded with copies of its last hand to a quarter-octave
+    count of hands (at most 19% more)."""
+    g = len(counts)
+    order = np.argsort(-np.asarray(counts, np.int64), kind="stable")
+    outs = []
+    for start in range(0, g, chunk):
+        sel = order[start : start + chunk]
+        if len(sel) < chunk:
+            n = min(quarter_octave(len(sel), step=16, minimum=16), chunk)
+            sel = np.concatenate([sel, np.repeat(sel[-1:], n - len(sel))])
+        size = min(quarter_octave(counts[sel].max(initial=0)), limit)
+        outs.append(fn(tuple(h[sel] for h in hands), size))
+    return jnp.concatenate(outs)[:g][np.argsort(order)]
+
+def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
+                geom: ImageGeometry = DEFAULT_GEOMETRY, batch_size: int | None = 32,
+                order: str | None = None, shadow_mean: str = "sum",
+                chunk: int | None = None) -> UInt8[Array, "g size size 15"]:  # fmt: skip
+    """`grasp_images`, each image built from the points inside its hand's volume only: the
+    same bits.
+
+    `volume_counts` gives the points (and shadow points) each hand's volume holds (one host
+    sync). The point channels and the shadow channels are imaged apart: hands sorted by
+    their count go `chunk` at a time (None: HAND_CHUNK, 512) through a compiled
+    call whose rows are compacted to the chunk's largest count, rounded up by
+    `quarter_octave`. The counts vary about 2x between hands, so a hand with few points no
+    longer pays for the fullest one; and since a compiled call depends only on the cloud's
+    (or shadow's) padded size and one rounded count, a few programs serve any number of
+    hands and views.
+    batch_size: hands per lax.map step inside a chunk (memory: about 40 B per point per
+    hand); None: the whole chunk in one vmap, the volume counts a chunk at a time too.
+    """
+    if shadow_mean not in SHADOW_MEANS:
+        raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
+    order = resolve_order(order)
+    hands = tuple(jnp.asarray(h) for h in (rots, samples, bottoms, centers))
+    g, size = int(hands[0].shape[0]), geom.image_size
+    chunk = max(1, int(HAND_CHUNK if chunk is None else chunk))  # fewer hands: one padded chunk
+    count_batch = 64 if batch_size is not None else max(min(g, chunk), 1)
+    n_pts, n_sh = (np.asarray(c) for c in volume_counts(points, mask, shadow, shadow_mask, *hands,
+                                                        batch_size=count_batch))  # fmt: skip
+    if g == 0:
+        return jnp.zeros((0, size, size, 5 * NUM_PROJECTIONS), jnp.uint8)
+    batch = min(chunk, g) if batch_size is None else min(batch_size, chunk, g)
+    pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
+    sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
+    real = geometry_dtype(pts, hands[0])  # one for both halves, as `grasp_image` has
+
+    def point_ch(h, n):
+        return point_channel_images(pts, nrm, msk, *h, geom, batch, n, order, real)
+
+    def shadow_ch(h, n):
+        return shadow_channel_images(sh, shm, *h, geom, batch, n, order, shadow_mean, real)
+
+    point_part = by_volume_chunks(point_ch, n_pts, hands, chunk, np.shape(points)[0])
+    shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0])
+    return interleave(point_part, shadow_part)
+
+def gpd_shadow(
+    points: Float[ArrayLike, "p 3"],
+    cameras: Float[ArrayLike, "c 3"],
+    seed: int | np.random.Generator | None = 0,
+    geom: ImageGeometry = DEFAULT_GEOMETRY,
+    deterministic: bool = False,
+) -> np.ndarray:
+    """Shadow (occluded space) points of a neighbourhood, GPD's HandSet::calculateShadow.
+
+    points (P, 3): the neighbourhood in the cloud frame (m); cameras (C, 3): the positions of
+    the cameras that saw it. From each point, floor(L / 3 mm) samples p + t * v along
+    v = L * (c - cam) / |c - cam| (c the neighbourhood's mean, L = geom.shadow_length) are
+    voxelised at 3 mm (truncation toward zero, as GPD's cast to int); the voxel sets of
+    the cameras are intersected; each voxel becomes voxel * 3 mm plus one N(0, 1) * 0.9 mm
+    offset on x, y and z alike. GPD draws t with its own LCG and the offsets from an
+    unseeded mt19937; here both come from `seed` (a numpy Generator or its seed).
+    `deterministic=True` uses t = j / n and no offset, as GPD's test vectors do.
+    Returns float64 (M, 3), voxels in lexicographic order (GPD's is its hash-set order).
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    cams = np.asarray(cameras, np.float64).reshape(-1, 3)
+    if len(pts) == 0 or len(cams) == 0:
+        return np.zeros((0, 3))
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    length = geom.shadow_length
+    n = int(np.floor(length / SHADOW_VOXEL_SIZE))
+    center = pts.sum(axis=0) / len(pts)
+    voxels = None
+    for cam in cams:
+        vec = center - cam
+        vec = length * vec / np.linalg.norm(vec)
+        if deterministic:
+            t = np.broadcast_to(np.arange(n) / n, (len(pts), n))
+        else:  # GPD's fastrand() / 32767: integers 0..32767 over 32767
+            t = rng.integers(0, 32768, size=(len(pts), n)) / 32767.0
+        ray = pts[:, None, :] + t[..., None] * vec
+        vox = np.trunc(ray * (1.0 / SHADOW_VOXEL_SIZE)).astype(np.int64).reshape(-1, 3)
+        vox = np.unique(vox, axis=0)
+        if voxels is None:
+            voxels = vox
+        else:
+            both, seen = np.unique(np.concatenate([voxels, vox]), axis=0, return_counts=True)
+            voxels = both[seen == 2]
+    out = voxels.astype(np.float64) * SHADOW_VOXEL_SIZE
+    if not deterministic:
+        out += rng.standard_normal((len(out), 1)) * (SHADOW_VOXEL_SIZE * SHADOW_JITTER)
+    return out

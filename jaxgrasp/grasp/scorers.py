@@ -1,0 +1,215 @@
+"""The grasp scorers by name: how each scores candidates, where its weights come from, and
+the paper's W_u for its score's scale.
+
+  antipodal  `antipodal.antipodal_quality_poses`, in [0, 1], no weights.
+  gpd        GPD's 15-channel images (`gpd_images.hand_images`) and its LeNet with GPD's
+             trained conv weights ($JAXGRASP_GPD_ROOT) and dense weights trained here
+             (checkpoints/grasp_gpd); score logit[1] - logit[0]. The image points are the
+             whole cloud (GPD: those within 0.10 m of the sample; the image volume lies within
+             that radius except at its far corners). The shadow channels come from the camera
+             position (`gpd_images.gpd_shadow` of the whole cloud as one neighbourhood);
+             without a camera they are empty.
+  pointnet   PointNetGPD (`pointnet.pointnet_score`) on the points of the closing region at
+             the hand's maximum opening (`gripper.closing_region`), weights from
+             checkpoints/grasp_pointnet; candidates with fewer than MIN_REGION_POINTS points
+             there are rejected as PointNetGPD does (counted in filters["pointnet_points"]).
+
+A learned scorer without its weights file is an InputError naming the file: never random
+weights. `register_scorer` adds a scorer of your own; `detect_grasps` then takes its name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from types import MappingProxyType
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxgrasp.errors import InputError
+from jaxgrasp.grasp.antipodal import antipodal_quality_poses
+from jaxgrasp.grasp.buckets import MIN_BUCKET, bucket
+from jaxgrasp.grasp.gpd_images import gpd_shadow, hand_images
+from jaxgrasp.grasp.gpd_net import GPDLeNet, gpd_score, load_dense_weights, load_gpd_conv_weights
+from jaxgrasp.grasp.gripper import closing_region
+from jaxgrasp.grasp.pointnet import (
+    MIN_REGION_POINTS,
+    N_POINTS,
+    PointNetGPD,
+    crop_to_grippers,
+    load_weights,
+    pointnet_score,
+)
+
+# "Measuring Uncertainty in Shape Completion to Improve Grasp Quality" (2024), Algorithm 1:
+W_U_GPD = 1e5  # W_u for GPD scores (CNN logit differences, hundreds to thousands)
+W_U_PROB = 0.1  # W_u for scores in [0, 1] (PointNetGPD probabilities)
+POINTNET_FILTER = "pointnet_points"  # filters key: too few points for PointNetGPD
+_CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
+# GPD grasp images per lax.map step by JAX backend (CandidateConfig.image_batch "auto"); a
+# backend not listed images each chunk of `gpd_images.HAND_CHUNK` hands in one vmap. On a CPU
+# wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with 128 or 512); on a
+# GPU each step is a loop of small kernels, so fewer, wider steps should launch fewer kernels
+# for the same work (reasoned, not yet timed: bench/grasp.py --image-batch 32 compares). The
+# images are the same bits at any batch.
+GPD_IMAGE_BATCH = MappingProxyType({"cpu": 32})
+
+
+@dataclasses.dataclass(frozen=True)
+class ScoreInputs:
+    """What a scorer sees of one cloud (all in its frame, meters).
+
+    points (N, 3), normals (N, 3) and mask (N,) (False: padding); cands: the Candidates;
+    idx (K,) the candidate slots to score (padded, `buckets.pad_indices`) and real (K,)
+    which of them are real; camera (3,) or None; key: for the scorer's own draws;
+    image_batch: `CandidateConfig.image_batch`.
+    """
+
+    points: jax.Array
+    normals: jax.Array
+    mask: np.ndarray
+    cands: object
+    idx: np.ndarray
+    real: np.ndarray
+    camera: np.ndarray | None
+    key: jax.Array
+    image_batch: int | None | str
+
+
+@dataclasses.dataclass(frozen=True)
+class Scorer:
+    """One grasp scorer.
+
+    score(model, inputs: ScoreInputs) -> (scores (K,), scored (K,) bool): a candidate not
+    scored (too few points, ...) is dropped. load(path) -> model, or None for a scorer with
+    no weights. weights: the default weights file. w_u: the paper's W_u for this score's
+    scale. model_type: the loaded model's class. rejects: the `filters` key counting the
+    candidates the scorer refused, if it refuses any. weights_kind: how error messages name
+    the weights file.
+    """
+
+    name: str
+    score: Callable
+    w_u: float
+    load: Callable[[Path], object] | None = None
+    weights: Path | None = None
+    model_type: type | None = None
+    rejects: str | None = None
+    weights_kind: str = "weights"
+
+
+_REGISTRY: dict[str, Scorer] = {}
+SCORERS: Mapping[str, Scorer] = MappingProxyType(_REGISTRY)
+
+
+def register_scorer(scorer: Scorer) -> Scorer:
+    """Add (or replace) a scorer under its name."""
+    _REGISTRY[scorer.name] = scorer
+    return scorer
+
+
+def get_scorer(name: str) -> Scorer:
+    """The registered scorer `name`; InputError naming the known ones otherwise."""
+    if name not in _REGISTRY:
+        raise InputError(f"scorer: unknown {name!r}; expected one of {', '.join(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def default_w_u(scorer: str) -> float:
+    """The paper's W_u for a scorer's name ("gpd" W_U_GPD; "pointnet", "antipodal" W_U_PROB)."""
+    return get_scorer(scorer).w_u
+
+
+def load_scorer(scorer: str, weights: str | os.PathLike | object | None = None):
+    """The model of a scorer (None for one without weights, such as "antipodal").
+
+    weights: a weights file (gpd: `gpd_net.save_dense_weights`' npz of ip1/ip2, GPD's conv
+    layers then come from $JAXGRASP_GPD_ROOT; pointnet: `pointnet.save_weights`' npz), an
+    already loaded model, or None for the scorer's shipped weights. InputError when the file
+    is missing: a learned scorer never runs on random weights.
+    """
+    s = get_scorer(scorer)
+    if s.load is None:
+        return None
+    if s.model_type is not None and isinstance(weights, nnx.Module):
+        if not isinstance(weights, s.model_type):
+            raise InputError(f"scorer {scorer!r} needs a {s.model_type.__name__}, "
+                             f"got {type(weights).__name__}")  # fmt: skip
+        return weights
+    path = Path(weights) if weights is not None else s.weights
+    if path is None or not path.is_file():
+        raise InputError(
+            f"{scorer} scorer: trained {s.weights_kind} file {path} not found; train them "
+            "(train/train_grasp_scorer.py) or pass --scorer-weights PATH"
+        )
+    return s.load(path)
+
+
+# ---------------------------------------------------------------------------- antipodal
+
+
+def _score_antipodal(model, x: ScoreInputs):
+    poses = x.cands.poses[x.idx]
+    return antipodal_quality_poses(x.points, x.normals, x.mask, poses, x.real, x.cands.geom), x.real
+
+
+# ---------------------------------------------------------------------------------- gpd
+
+
+def gpd_shadow_points(points, camera, key) -> tuple[np.ndarray, np.ndarray]:
+    """GPD's shadow of the whole cloud seen from `camera`, padded: (S, 3), (S,) mask."""
+    if camera is None:
+        return np.zeros((MIN_BUCKET, 3), np.float32), np.zeros(MIN_BUCKET, bool)
+    seed = int(jax.random.randint(key, (), 0, np.iinfo(np.int32).max))
+    shadow = gpd_shadow(points, np.asarray(camera)[None], seed=seed).astype(np.float32)
+    size = bucket(len(shadow))
+    out = np.zeros((size, 3), np.float32)
+    out[: len(shadow)] = shadow
+    return out, np.arange(size) < len(shadow)
+
+
+def resolve_image_batch(setting) -> int | None:
+    """CandidateConfig.image_batch resolved for the default backend."""
+    return GPD_IMAGE_BATCH.get(jax.default_backend()) if setting == "auto" else setting
+
+
+def _score_gpd(model, x: ScoreInputs):
+    shadow, shadow_mask = gpd_shadow_points(np.asarray(x.points)[x.mask], x.camera, x.key)
+    c, i = x.cands, x.idx
+    images = hand_images(x.points, x.normals, x.mask, shadow, shadow_mask, c.rotations[i],
+                         c.samples[i], c.bottoms[i], c.centers[i],
+                         batch_size=resolve_image_batch(x.image_batch))  # fmt: skip
+    return gpd_score(model, images), x.real
+
+
+def _load_gpd(path: Path) -> GPDLeNet:
+    model = GPDLeNet(nnx.Rngs(0))
+    load_gpd_conv_weights(model)  # GPD's conv1/conv2 (and its ip1 bias / ip2, replaced next)
+    load_dense_weights(model, path)
+    return model
+
+
+# ----------------------------------------------------------------------------- pointnet
+
+
+def _score_pointnet(model, x: ScoreInputs):
+    geom = x.cands.geom
+    region = closing_region(geom, geom.max_aperture)
+    crops, masks = crop_to_grippers(x.points, x.cands.poses[x.idx], region, N_POINTS, x.key,
+                                    point_mask=x.mask)  # fmt: skip
+    enough = jnp.sum(masks, axis=1) >= MIN_REGION_POINTS
+    return pointnet_score(model, crops, enough), enough
+
+
+register_scorer(Scorer("antipodal", _score_antipodal, W_U_PROB))
+register_scorer(Scorer("gpd", _score_gpd, W_U_GPD, load=_load_gpd,
+                       weights=_CHECKPOINTS / "grasp_gpd" / "dense.npz",  # save_dense_weights
+                       model_type=GPDLeNet, weights_kind="dense (ip1/ip2) weights"))  # fmt: skip
+register_scorer(Scorer("pointnet", _score_pointnet, W_U_PROB, load=load_weights,
+                       weights=_CHECKPOINTS / "grasp_pointnet" / "weights.npz",  # save_weights
+                       model_type=PointNetGPD, rejects=POINTNET_FILTER))  # fmt: skip
