@@ -248,7 +248,7 @@ def _compile_table(objects, rows: int, impl: str, configs) -> list[list]:
 
 def compile_ahead(objects, rows: int, impl: str) -> None:
     """The MJX compile of the sweep's execution rollouts (rows worlds x 2600 steps per
-    object), side by side in one run: each object traced (`engines.lower_rollout`) and
+    object), side by side in one run: each object traced (`engines.rollout_tracer`) and
     compiled alone with MJX's per-mesh collision groups and with its hulls batched
     (`PhysicsConfig.mjx_batch_hulls`); then, batched, every object traced in turn and all
     compiled together on threads (`engines.precompile`'s way). JAX's in-memory caches are

@@ -134,7 +134,7 @@ def _cmd_grasp(args: argparse.Namespace) -> int:
     if args.up is not None and not args.complete:
         raise InputError("--up goes with --complete (it orients the cloud for the network)")
     config = DetectConfig(scorer=args.scorer, num=args.num, w_u=args.w_u,
-                          uncertainty=args.uncertainty,
+                          uncertainty=args.uncertainty, reduction=args.reduction,
                           candidates=CandidateConfig(num_samples=args.candidate_samples),
                           support_plane=args.support_plane)  # fmt: skip
     model = load_scorer(args.scorer, args.scorer_weights)  # before any work: weights exist
@@ -250,6 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--num", type=int, default=15, help="grasps kept and rescored (paper: 15)")
     gr.add_argument("--top", type=int, default=5, help="grasps shown in the table")
     gr.add_argument("--w-u", type=float, default=None, help="W_u (default: 1e5 gpd, 0.1 else)")
+    gr.add_argument("--reduction", default="sum",
+                    help="how the std in a grasp's closing region becomes its uncertainty U: "
+                    "sum (the paper), mean, max, predicted (the mean over predicted points), "
+                    "pads (weighted toward the finger pads)")  # fmt: skip
     gr.add_argument("--json", action="store_true", help="print the Grasp JSON instead")
     gr.add_argument("--out", default=None, help="also write the Grasp JSON to this file")
     gr.add_argument("--complete", action="store_true", help="complete a raw cloud first")

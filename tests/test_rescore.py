@@ -133,6 +133,31 @@ def test_zero_std_keeps_score_known_std_drops_exactly(reduction):
     np.testing.assert_array_equal(res.score, scores)
 
 
+def test_other_reductions_of_the_same_crop():
+    """max, predicted (seen points, std 0, left out of the mean) and pads (the std near the
+    finger pads weighs most) against numpy on grasp B's box."""
+    cps, points, std, (n_a, n_b) = two_grasp_cloud(np.random.default_rng(2))
+    std[n_a : n_a + 5] = 0.0  # five of B's points were seen by the camera
+    scores = np.array([900.0, 800.0, 700.0, 600.0], np.float32)
+    b = slice(n_a, n_a + n_b)
+    std_b = std[b].astype(np.float64)
+    rot_b = Rotation.random(2, random_state=3).as_matrix()[1]
+    y = (points[b] - np.array([0.4, 0.2, 0.1])) @ rot_b[:, 1]  # along B's closing axis
+    pads = np.sum(std_b * np.exp(-(HALF[1] - np.abs(y)) / rs.PAD_DECAY_M))
+    want = {"max": std_b.max(), "predicted": std_b[5:].mean(), "pads": pads,
+            "mean": std_b.mean(), "sum": std_b.sum()}  # fmt: skip
+    for reduction, u in want.items():
+        res = rs.rescore(scores, cps, points, std, 1.0, reduction=reduction)
+        np.testing.assert_allclose(res.uncertainty[1], u, rtol=1e-5, err_msg=reduction)
+        np.testing.assert_allclose(res.score_uncertainty[1], scores[1] - u, rtol=1e-6)
+        assert float(res.uncertainty[0]) == 0.0  # A's points are all known
+    # the pad distance: 0 on a pad face, half the width midway between the pads
+    d = np.asarray(rs.pad_distance(jnp.asarray(cps[1:2]), jnp.asarray(cps[1])))
+    np.testing.assert_allclose(d, 0.0, atol=1e-6)
+    mid = np.asarray(rs.pad_distance(jnp.asarray(cps[1:2]), jnp.asarray(cps[1].mean(0)[None])))
+    np.testing.assert_allclose(mid, HALF[1], rtol=1e-5)
+
+
 def test_uncertainty_reorders_two_grasps():
     cps, points, std, (n_a, n_b) = two_grasp_cloud(np.random.default_rng(4))
     # B scores higher but sits on uncertain points: 25 points x ~4 mm = ~0.1 m of std, so
@@ -291,7 +316,7 @@ def test_bad_inputs(scene):
         (dict(w_u=-1.0), "w_u: must be"),
         (dict(w_u=float("nan")), "w_u: must be"),
         (dict(w_u="big"), "w_u: expected a number"),
-        (dict(reduction="max"), "reduction"),
+        (dict(reduction="median"), "reduction"),
         (dict(scores=np.array([1.0, np.nan, 1.0, 1.0])), "scores: 1 valid grasp"),
         (dict(contact_points=skewed), "grasp 0 do not form a box"),
         (dict(contact_points=nan_cps), "NaN or Inf in grasp 2"),

@@ -99,6 +99,7 @@ def observe(
     intr: CameraIntrinsics = DEFAULT_INTRINSICS,
     seg: SegmentConfig = DEFAULT_SEGMENT,
     require_visible: bool = False,
+    transform_dtype=np.float32,
 ) -> Observation:
     """One depth view of `mesh` (its own frame) at T_world_obj on the table z = 0, seen from
     T_world_cam: render -> sensor -> back-project -> world frame -> segment.
@@ -106,8 +107,12 @@ def observe(
     With seg.roi_margin set, only the window around the object's projected box is rendered
     (ViewRejected "object_out_of_view" when that box lies outside the image).
     require_visible: also reject views whose object touches the image border or the range
-    limits (a dataset wants whole objects; a robot takes what it sees). The rng draws, in
-    order: the sensor's noise and dropout, then RANSAC's samples.
+    limits (a dataset wants whole objects; a robot takes what it sees). transform_dtype: the
+    arithmetic of the camera-to-world transform, np.float32 (the dataset views': float32
+    holds world coordinates within 3 m to ~0.2 um, far below the sensor noise) or np.float64
+    (the trials': rounded to float32 once); the two differ by at most a float32 ulp, kept
+    apart so that each gives the points it always gave. The rng draws, in order: the
+    sensor's noise and dropout, then RANSAC's samples.
     """
     T_world_cam = np.asarray(T_world_cam, np.float64)
     window = None
@@ -125,6 +130,7 @@ def observe(
         depth, normal_dot = depth[v0:v1, u0:u1], normal_dot[v0:v1, u0:u1]
     depth = apply_sensor(depth, normal_dot, sensor, rng)
     pts_cam, _ = backproject(depth, intr, window)
-    pts = (pts_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]).astype(np.float32)
+    R, t = T_world_cam[:3, :3].astype(transform_dtype), T_world_cam[:3, 3].astype(transform_dtype)
+    pts = (pts_cam @ R.T + t).astype(np.float32)
     keep = segment_object(pts, pts_cam[:, 2], rng, sensor, seg)
     return Observation(pts[keep], pts_cam[keep], T_world_cam, len(pts_cam))

@@ -56,15 +56,15 @@ class DetectConfig:
 
     scorer: a registered scorer's name (`scorers.SCORERS`: "antipodal", "gpd", "pointnet").
     num: grasps kept by S and rescored (the paper: 15). w_u: Algorithm 1's weight (None: the
-    scorer's paper value, `scorers.default_w_u`). uncertainty: apply S' = S - w_u * std_sum
-    (needs a std; otherwise S' = S, w_u 0). reduction: "sum" (the paper) or "mean" of the
-    cropped std. kappa: std weight of the robust score over MC samples. geom: the hand.
-    candidates: GPD's search parameters. scorer_weights: the learned scorer's weights file
-    (None: the shipped ones). support_plane (a, b, c, d): the table, a x + b y + c z + d = 0
-    with (a, b, c) toward the object, in the cloud's frame (the world frame of
-    `jaxgrasp.data`: (0, 0, 1, 0)); hands whose open fingers or body would reach below it
-    are removed (filter "table"). GPD has no such test and proposes grasps from under the
-    table. InputError for a bad value.
+    scorer's paper value, `scorers.default_w_u`). uncertainty: apply S' = S - w_u * U (needs
+    a std; otherwise S' = S, w_u 0). reduction: how the cropped points' std becomes the
+    grasp's uncertainty U (`rescore.REDUCTIONS`; "sum": the paper's). kappa: std weight of
+    the robust score over MC samples. geom: the hand. candidates: GPD's search parameters.
+    scorer_weights: the learned scorer's weights file (None: the shipped ones).
+    support_plane (a, b, c, d): the table, a x + b y + c z + d = 0 with (a, b, c) toward the
+    object, in the cloud's frame (the world frame of `jaxgrasp.data`: (0, 0, 1, 0)); hands
+    whose open fingers or body would reach below it are removed (filter "table"). GPD has no
+    such test and proposes grasps from under the table. InputError for a bad value.
     """
 
     scorer: str = "antipodal"
@@ -99,22 +99,23 @@ class GraspResult:
     """K <= num grasps of one cloud, best first by S' (index i has rank_after i).
 
     poses (K, 4, 4): T_frame_grasp in the input frame (docs/contracts.md, the grasp frame).
-    widths (K,) m. scores (K,) S of the scorer; scores_uncertainty (K,) S' = S - w_u *
-    std_sum (or std_mean with reduction "mean"). rank_before / rank_after (K,) int: 0 = best
-    by S / S'. contact_points (K, 8, 3) input frame, `gripper.contact_points` of each pose
-    and width. n_cropped (K,) int, std_sum / std_mean (K,) m: the points in each
-    contact-point box and their std (zeros without std). w_u: the weight used (0 when no
-    uncertainty was applied). filters: candidates removed per filter; message:
-    `candidates.explain`'s line. candidate_index (K,): slot in the candidate search.
-    robust_* (K,): with MC samples, the robust score (`robust.support_quality` on each
-    sample, mean - kappa * std over T), its mean and std, and its rank among the K; None
-    without samples.
+    widths (K,) m. scores (K,) S of the scorer; scores_uncertainty (K,) S' = S - w_u * U;
+    uncertainty (K,) U (m) by the config's reduction (the paper's: std_sum). rank_before /
+    rank_after (K,) int: 0 = best by S / S'. contact_points (K, 8, 3) input frame,
+    `gripper.contact_points` of each pose and width. n_cropped (K,) int, std_sum / std_mean
+    (K,) m: the points in each contact-point box and their std (zeros without std). w_u: the
+    weight used (0 when no uncertainty was applied). filters: candidates removed per filter;
+    message: `candidates.explain`'s line. candidate_index (K,): slot in the candidate
+    search. robust_* (K,): with MC samples, the robust score (`robust.support_quality` on
+    each sample, mean - kappa * std over T), its mean and std, and its rank among the K;
+    None without samples.
     """
 
     poses: np.ndarray
     widths: np.ndarray
     scores: np.ndarray
     scores_uncertainty: np.ndarray
+    uncertainty: np.ndarray
     rank_before: np.ndarray
     rank_after: np.ndarray
     contact_points: np.ndarray
@@ -203,7 +204,7 @@ def _select_rescore(scores, ok, poses, widths, points, std, point_mask, w_u, num
 def _empty_result(config: DetectConfig, filters, message, cands) -> GraspResult:
     z = lambda *shape, dt=np.float32: np.zeros((0, *shape), dt)
     return GraspResult(
-        poses=z(4, 4), widths=z(), scores=z(), scores_uncertainty=z(),
+        poses=z(4, 4), widths=z(), scores=z(), scores_uncertainty=z(), uncertainty=z(),
         rank_before=z(dt=np.int32), rank_after=z(dt=np.int32), contact_points=z(8, 3),
         n_cropped=z(dt=np.int32), std_sum=z(), std_mean=z(), w_u=0.0, scorer=config.scorer,
         reduction=config.reduction, filters=filters, message=message,
@@ -227,6 +228,7 @@ def _result(top_i, keep, cps, res, robust, cands, w, config, filters, message) -
     return GraspResult(
         poses=np.asarray(cands.poses)[top], widths=np.asarray(cands.widths)[top],
         scores=pick(res.score), scores_uncertainty=pick(res.score_uncertainty),
+        uncertainty=pick(res.uncertainty),
         rank_before=pick(res.rank_before, np.int32), rank_after=np.arange(k, dtype=np.int32),
         contact_points=pick(cps), n_cropped=pick(res.n_cropped, np.int32),
         std_sum=pick(res.std_sum), std_mean=pick(res.std_mean), w_u=w, scorer=config.scorer,

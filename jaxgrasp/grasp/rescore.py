@@ -13,6 +13,7 @@ Which variant to use (`robust_score` lives in jaxgrasp.grasp.robust):
   point density (a denser completion, or a grasp over more surface, pays more for the same
   uncertainty); the mean does not, so prefer it when clouds of different density are compared.
   W_u then weighs meters of std, not meters times points: the paper's values do not carry over.
+  "max", "predicted" and "pads" (REDUCTIONS) are further ways to reduce the same crop.
 - `robust_score`: each grasp's quality on each of the T MC samples, mean - kappa * std over T.
   Needs the samples and T quality evaluations (T times the scorer's cost), but kappa is in
   units of the quality's own spread (no W_u to calibrate per scorer) and it sees errors that
@@ -40,7 +41,18 @@ from jaxgrasp.grasp.checks import (
 from jaxgrasp.grasp.contact_box import crop_masks
 from jaxgrasp.validate import all_valid_or, check_nonnegative, is_concrete
 
-REDUCTIONS = ("sum", "mean")
+# How the std of a grasp's cropped points becomes its uncertainty U (S' = S - W_u * U):
+#   sum        the paper's Algorithm 1: the sum over the closing region
+#   mean       their mean (0 for an empty crop): independent of the point density
+#   max        their largest std
+#   predicted  the mean over the predicted points only (a completion's input points, the
+#              ones the camera saw, have std exactly 0)
+#   pads       the sum weighted by exp(-d / PAD_DECAY_M), d the distance to the nearer
+#              finger pad's face: the std where the fingers touch
+REDUCTIONS = ("sum", "mean", "max", "predicted", "pads")
+# Decay length (m) of the "pads" weights: the few millimetres next to a pad face decide
+# whether the fingers meet the surface where the completion put it.
+PAD_DECAY_M = 0.005
 
 
 # ---------------------------------------------------------------- ranking and results
@@ -63,15 +75,17 @@ def rank_scores(
 class RescoreResult:
     """Algorithm 1 for G grasps (ranks: 0 = best, invalid grasps last, ties by index).
 
-    score: (G,) S as given. score_uncertainty: (G,) S' = S - w_u * (std_sum or std_mean).
-    std_sum: (G,) sum of the cropped points' std (m). std_mean: (G,) their mean (m; 0 for an
-    empty crop). n_cropped: (G,) number of cropped points. rank_before / rank_after: (G,)
+    score: (G,) S as given. score_uncertainty: (G,) S' = S - w_u * uncertainty.
+    uncertainty: (G,) U of the reduction (m; REDUCTIONS). std_sum: (G,) sum of the cropped
+    points' std (m). std_mean: (G,) their mean (m; 0 for an empty crop). n_cropped: (G,)
+    number of cropped points. rank_before / rank_after: (G,)
     rank of each grasp by S / by S'. order_before / order_after: (G,) grasp indices best
     first by S / by S'. Invalid grasps keep their computed values but rank last.
     """
 
     score: Float[Array, " g"]
     score_uncertainty: Float[Array, " g"]
+    uncertainty: Float[Array, " g"]
     std_sum: Float[Array, " g"]
     std_mean: Float[Array, " g"]
     n_cropped: Int[Array, " g"]
@@ -94,11 +108,40 @@ def rescore_arrays(
     std_sum = jnp.sum(jnp.where(mask, std[None, :], 0.0), axis=1)
     n = jnp.sum(mask, axis=1, dtype=jnp.int32)
     std_mean = jnp.where(n > 0, std_sum / jnp.maximum(n, 1), 0.0)
-    penalty = std_sum if reduction == "sum" else std_mean
+    penalty = _reduce(reduction, mask, std, std_sum, std_mean, contact_points, points)
     s_prime = scores - w_u * penalty
     rank_b, order_b = rank_scores(scores, grasp_mask)
     rank_a, order_a = rank_scores(s_prime, grasp_mask)
-    return RescoreResult(scores, s_prime, std_sum, std_mean, n, rank_b, rank_a, order_b, order_a)
+    return RescoreResult(scores, s_prime, penalty, std_sum, std_mean, n, rank_b, rank_a, order_b,
+                         order_a)  # fmt: skip
+
+
+def pad_distance(contact_points, points):
+    """(G, N) distance (m) of each point from the nearer pad face of each grasp, measured
+    along the closing axis (0 on a face, half the width midway). The pads are the faces of
+    contact points 0-3 and 4-7 (`gripper.contact_points`' order)."""
+    a, b = jnp.mean(contact_points[:, :4], axis=1), jnp.mean(contact_points[:, 4:], axis=1)
+    gap = b - a
+    half = 0.5 * jnp.linalg.norm(gap, axis=-1)
+    axis = gap / jnp.maximum(2.0 * half, 1e-9)[:, None]
+    y = jnp.einsum("gnk,gk->gn", points[None] - (0.5 * (a + b))[:, None], axis)
+    return jnp.maximum(half[:, None] - jnp.abs(y), 0.0)
+
+
+def _reduce(reduction: str, mask, std, std_sum, std_mean, contact_points, points):
+    """U (G,) of each grasp's cropped points (mask (G, N)) by `reduction` (REDUCTIONS)."""
+    if reduction == "sum":
+        return std_sum
+    if reduction == "mean":
+        return std_mean
+    cropped = jnp.where(mask, std[None, :], 0.0)
+    if reduction == "max":
+        return jnp.max(cropped, axis=1)
+    if reduction == "predicted":
+        k = jnp.sum(mask & (std[None, :] > 0), axis=1)
+        return jnp.where(k > 0, std_sum / jnp.maximum(k, 1), 0.0)
+    w = jnp.exp(-pad_distance(contact_points, points) / PAD_DECAY_M)
+    return jnp.sum(cropped * w, axis=1)
 
 
 # ---------------------------------------------------------------- public Algorithm 1
@@ -119,7 +162,7 @@ def rescore(
     scores: (G,) grasp scores S (any scale; pick w_u for it, see `scorers.default_w_u`).
     contact_points: (G, 8, 3) the 8 contact points of each grasp, in the cloud's frame (m).
     points: (N, 3) the completed cloud (m); std: (N,) per-point std (m, >= 0).
-    w_u: weight of the uncertainty (>= 0). reduction: "sum" (the paper) or "mean".
+    w_u: weight of the uncertainty (>= 0). reduction: one of REDUCTIONS ("sum": the paper).
     point_mask / grasp_mask: validity of points / grasps (padding); invalid grasps rank last.
     Raises InputError for bad shapes, NaN or negative std, w_u < 0, unknown reduction.
     """

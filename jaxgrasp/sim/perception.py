@@ -65,7 +65,9 @@ def partial_view(
     an empty cloud when the camera sees no object or no table (the robot sees nothing)."""
     T_cam = camera_pose(scene)
     try:
-        return observe(scene.obj.mesh, T_world_obj, T_cam, rng, sensor, intr, seg).points, T_cam
+        obs = observe(scene.obj.mesh, T_world_obj, T_cam, rng, sensor, intr, seg,
+                      transform_dtype=np.float64)
+        return obs.points, T_cam
     except ViewRejected:
         return np.zeros((0, 3), np.float32), T_cam
 
