@@ -23,7 +23,10 @@ from pathlib import Path
 
 from jaxgrasp.errors import InputError
 from jaxgrasp.experiments import table1 as T1
+from jaxgrasp.experiments.processes import EXIT_RESUME, run_children, without_option
 from jaxgrasp.experiments.table1_report import rebuild, write_run
+from jaxgrasp.perception import load_models
+from jaxgrasp.sim.trial_loop import PerceptionPaused
 
 
 def parse(argv) -> tuple[argparse.Namespace, T1.Table1Config]:
@@ -61,19 +64,19 @@ def main(argv=None) -> int:
 
         enable_compile_cache()  # each object's child and each resumed run load what one compiled
         if len(config.objects) > 1 and not a.same_process:  # one child process per object
-            rest = T1.without_option(argv, "--objects")
+            rest = without_option(argv, "--objects")
             child = lambda n: [sys.executable, __file__, *rest, "--objects", n, "--cache-only"]
-            if rc := T1.run_children(config, a.out, child):
+            if rc := run_children(config.objects, lambda n: T1.is_done(config, a.out, n), child):
                 return rc
-        model, weights, msg = T1.load_models(config)
+        model, weights, msg = load_models(config.checkpoint, config.scorers)
         stop = (a.trials_per_process or None) if a.cache_only else None
         done = T1.run_objects(config, a.out, model, weights, stop, lambda s: print(s, flush=True))
     except InputError as e:
         print(f"table1: error: {e}", file=sys.stderr)
         return 2
-    except T1.PerceptionPaused as e:
+    except PerceptionPaused as e:
         print(f"{e}; continuing in a fresh process", flush=True)
-        return T1.EXIT_RESUME
+        return EXIT_RESUME
     if not a.cache_only:
         print(write_run(a.out, done, config, msg, time.perf_counter() - t0))
         print(f"total {time.perf_counter() - t0:.0f} s")

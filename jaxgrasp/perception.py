@@ -30,7 +30,8 @@ from jaxgrasp.validate import check_count
 
 __all__ = [
     "Observation", "PerceiveConfig", "Perceived", "ViewRejected", "complete_cloud",
-    "complete_files", "load_completion", "object_completion", "observe", "perceive",
+    "complete_files", "load_completion", "load_models", "object_completion", "observe",
+    "perceive",
 ]  # fmt: skip
 
 STD_KINDS = ("point", "surface")
@@ -145,6 +146,18 @@ def load_completion(checkpoint=None):
         checkpoint = shipped
     model, _, info = load_checkpoint(Path(checkpoint))
     return model, info, f"completion: {info['name']} ({info['preset']})"
+
+
+def load_models(checkpoint=None, scorers=()):
+    """(completion model, {scorer: its model}, a line naming the completion) for an
+    experiment: InputError when no completion checkpoint is given and none is shipped, or a
+    learned scorer lacks its weights."""
+    from jaxgrasp.grasp.scorers import load_scorer
+
+    model, _, message = load_completion(checkpoint)
+    if model is None:
+        raise InputError(message)
+    return model, {s: load_scorer(s) for s in scorers}, message
 
 
 def object_completion(name: str, seed: int = 0, passes: int = DEFAULT_NUM_SAMPLES,

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxgrasp.experiments import stats, table1, table1_report
+from jaxgrasp.experiments import processes, stats, table1, table1_report
 from jaxgrasp.sim import trial_loop
 
 K = table1.Table1Config().num_candidates
@@ -95,8 +95,8 @@ def test_summary_precisions_and_bootstrap():
 
 def test_child_argv_drops_the_object_list():
     argv = ["--trials", "10", "--objects", "025_mug", "055_baseball", "--out", "x"]
-    assert table1.without_option(argv, "--objects") == ["--trials", "10", "--out", "x"]
-    assert table1.without_option(["--seed", "1"], "--objects") == ["--seed", "1"]
+    assert processes.without_option(argv, "--objects") == ["--trials", "10", "--out", "x"]
+    assert processes.without_option(["--seed", "1"], "--objects") == ["--seed", "1"]
 
 
 def test_children_are_restarted_until_the_object_is_done(tmp_path):
@@ -118,17 +118,20 @@ def test_children_are_restarted_until_the_object_is_done(tmp_path):
         return subprocess.CompletedProcess(cmd, rc if rc != "empty" else 0)
 
     child = lambda name: ["child", "--objects", name]
-    script.update(box=[table1.EXIT_RESUME, table1.EXIT_RESUME, 0], mug=[0])
-    assert table1.run_children(config, tmp_path, child, run) == 0
+    done = lambda name: table1.is_done(config, tmp_path, name)
+    go = lambda: processes.run_children(config.objects, done, child, run)
+    resume = processes.EXIT_RESUME
+    script.update(box=[resume, resume, 0], mug=[0])
+    assert go() == 0
     assert started == ["box", "box", "box", "mug"]
     started.clear()
-    assert table1.run_children(config, tmp_path, child, run) == 0 and started == []  # all done
+    assert go() == 0 and started == []  # all done
     for f in tmp_path.glob("outcomes_*.json"):
         f.unlink()
-    script.update(box=[table1.EXIT_RESUME, 2], mug=[0])
-    assert table1.run_children(config, tmp_path, child, run) == 2 and started == ["box", "box"]
+    script.update(box=[resume, 2], mug=[0])
+    assert go() == 2 and started == ["box", "box"]
     script.update(box=["empty"])
-    assert table1.run_children(config, tmp_path, child, run) == 1
+    assert go() == 1
 
 
 def test_perception_resumes_at_the_trial_it_stopped_in(tmp_path, monkeypatch):

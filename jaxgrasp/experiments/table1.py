@@ -21,15 +21,14 @@ five. A trial with fewer than five feasible grasps counts the missing ones as fa
 Pure pieces: `Table1Config` (presets "paper" and "full"), `perceive_trial` (one view ->
 every source x scorer's candidates), `methods` / `select` (the rankings), `execute_methods`
 (the executions and outcomes); `run_object` ties them together with its result files
-(resumable), `run_children` runs each object in a fresh process. The summary, tables and
-chart are `table1_report`'s.
+(resumable); `processes.run_children` runs each object in a fresh process. The summary,
+tables and chart are `table1_report`'s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -65,8 +64,6 @@ PAPER_RANK5 = {
 }  # fmt: skip
 SWEEP = {"gpd": (0.0, 1e3, 1e4, 1e5, 1e6), "pointnet": (0.0, 0.01, 0.1, 1.0)}
 SOURCES = ("partial", "completion", "mc")
-# A child's exit status when it stopped its object's perception to be started afresh.
-EXIT_RESUME = 75
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,34 +344,6 @@ def run_object(name: str, config: Table1Config, model, weights: dict, out: Path,
     return done
 
 
-def run_children(config: Table1Config, out: Path, command, run=subprocess.run) -> int:
-    """Each object of `config` not yet done in `out` by a child process of its own:
-    `command(name)` is the child's argv, `run` how it is started. A child that exits
-    EXIT_RESUME stopped to continue afresh and is started again. 0, or the first failing
-    child's status."""
-    for name in config.objects:
-        while not is_done(config, out, name):
-            rc = run(command(name)).returncode
-            if rc not in (0, EXIT_RESUME):
-                return rc
-            if rc == 0 and not is_done(config, out, name):
-                print(f"{name}: its child process wrote no outcomes", file=sys.stderr)
-                return 1
-    return 0
-
-
-def load_models(config: Table1Config):
-    """(completion model, {scorer: its model}, a line naming the completion); InputError
-    when no completion checkpoint is given and none is shipped, or a scorer lacks weights."""
-    from jaxgrasp.grasp.scorers import load_scorer
-    from jaxgrasp.perception import load_completion
-
-    model, _, message = load_completion(config.checkpoint)
-    if model is None:
-        raise InputError(message)
-    return model, {s: load_scorer(s) for s in config.scorers}, message
-
-
 def run_objects(config: Table1Config, out: Path, model, weights: dict,
                 stop_after: int | None = None, progress=print) -> dict[str, dict]:  # fmt: skip
     """`run_object` for each object in turn ({object: outcomes}), a line per object to
@@ -389,14 +358,3 @@ def run_objects(config: Table1Config, out: Path, model, weights: dict,
         progress(f"{name}: {time.perf_counter() - t:.0f} s, {d['simulated_grasps']} grasps "
                  f"simulated; P@5 {line}")  # fmt: skip
     return done
-
-
-def without_option(argv: list[str], option: str) -> list[str]:
-    """argv less `option` and its values (up to the next --option)."""
-    if option not in argv:
-        return list(argv)
-    i = j = argv.index(option)
-    j += 1
-    while j < len(argv) and not argv[j].startswith("--"):
-        j += 1
-    return argv[:i] + argv[j:]

@@ -1,0 +1,84 @@
+"""The per-grasp outcome evaluation: its statistics on hand-made records whose answers are
+known, and one real placement of the box end to end (tiny network, C engine)."""
+
+import numpy as np
+import pytest
+
+from jaxgrasp.experiments import grasp_calibration as GC
+from jaxgrasp.experiments import grasp_calibration_report as R
+
+
+def test_auc_counts_ties_half_and_needs_both_classes():
+    rng = np.random.default_rng(0)
+    score = rng.integers(0, 5, 200).astype(float)  # many ties
+    success = rng.random(200) < 0.4
+    pos, neg = score[success], score[~success]
+    brute = np.mean((pos[:, None] > neg[None]) + 0.5 * (pos[:, None] == neg[None]))
+    assert R.auc(score, success) == pytest.approx(brute)
+    assert R.auc(-score, success) == pytest.approx(1 - brute)
+    assert np.isnan(R.auc(score, np.ones(200, bool)))
+
+
+def test_logistic_fit_recovers_a_known_model():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(4000, 2))
+    p = 1 / (1 + np.exp(-(0.3 + 1.5 * x[:, 0] - 0.8 * x[:, 1])))
+    w = R.logistic_fit(x, (rng.random(4000) < p).astype(float))
+    np.testing.assert_allclose(w, [0.3, 1.5, -0.8], atol=0.15)
+
+
+def _records(rng, placements=6, n=8):
+    """Records of one object where the point std's sum decides the outcome: grasps with
+    U above 0.5 fail; S is noise."""
+    d = {"obj7": np.zeros((placements, 7)), "settle_invalid": np.zeros(placements, bool)}
+    u = rng.random((placements, n))
+    s = "gpd/"
+    d[s + "score"] = rng.normal(size=(placements, n))
+    d[s + "robust"] = rng.normal(size=(placements, n))
+    for v in GC.VARIANTS:
+        d[s + f"u/{v}"] = u if v == "point/sum" else rng.random((placements, n))
+    d[s + "feasible"] = np.ones((placements, n), bool)
+    d[s + "feasible"][:, -1] = False  # the planner refused one candidate per placement
+    outcome = np.where(u > 0.5, GC.OUTCOMES.index("dropped"), 0)
+    outcome[:, -1] = GC.NOT_EXECUTED
+    outcome[0, 0] = GC.OUTCOMES.index("invalid")  # an unstable simulation: left out
+    d[s + "outcome"] = outcome
+    return d
+
+
+def test_summary_finds_the_uncertainty_that_decides():
+    rng = np.random.default_rng(2)
+    done = {"a": _records(rng), "b": _records(rng)}
+    out = R.summarise(done, ["gpd"])["gpd"]
+    assert out["invalid"] == 2 and out["grasps"] == 2 * (6 * 7 - 1)
+    rows = out["rows"]
+    assert rows["-U point/sum"]["auc"] == 1.0 and rows["-U point/sum"]["auc_within"] == 1.0
+    assert abs(rows["S"]["auc"] - 0.5) < 0.25
+    # ranking by -U puts the holding grasps first: every placement's first grasp holds
+    assert rows["-U point/sum"]["p1"] == 1.0 and rows["-U point/sum"]["p5_vs_S"][1] > 0
+    # the logistic model on (S, U), fitted on the other object, ranks as U does
+    assert rows["logistic point/sum"]["auc"] > 0.95
+    assert set(out["per_object"]["S"]) == {"a", "b"}
+    md = R.markdown(R.summarise(done, ["gpd"]), "header")
+    assert "| -U point/sum | 1.000" in md and "AUC per object (gpd)" in md
+
+
+def test_one_placement_of_the_box_end_to_end(tiny_checkpoint, menagerie_root, tmp_path):
+    from jaxgrasp.perception import load_models
+
+    config = GC.CalibrationConfig(objects=("box",), placements=1, top_n=4,
+                                  scorers=("antipodal",), num_mc=2)  # fmt: skip
+    model, weights, _ = load_models(tiny_checkpoint, config.scorers)
+    d = GC.run_object("box", config, model, weights, tmp_path)
+    assert GC.results_file(tmp_path, "box").is_file()
+    assert not list(tmp_path.glob("*.part.npz"))
+    k = "antipodal/"
+    assert d[k + "poses"].shape == (1, 4, 4, 4) and d[k + "outcome"].shape == (1, 4)
+    ran = d[k + "feasible"] & d[k + "valid"]
+    assert np.all((d[k + "outcome"] == GC.NOT_EXECUTED) == ~ran)
+    valid = d[k + "valid"][0]
+    for v in GC.VARIANTS:  # every U is >= 0 and 0 for padding
+        assert np.all(d[k + f"u/{v}"] >= 0) and np.all(d[k + f"u/{v}"][0][~valid] == 0)
+    assert np.all(d[k + "n_pred"] <= d[k + "n_box"])
+    again = GC.run_object("box", config, None, {}, tmp_path)  # stored: nothing runs again
+    np.testing.assert_array_equal(again[k + "outcome"], d[k + "outcome"])
