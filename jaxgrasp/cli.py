@@ -236,9 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
     comp.add_argument("--num-samples", type=int, default=60, help="MC dropout passes T")
     comp.add_argument("--save-samples", action="store_true", help="store every pass (fp16)")
     comp.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
-    comp.add_argument("--std", default="point", choices=("point", "surface"),
+    comp.add_argument("--std", default="point",
                       help="point: each point's spread over the passes (the paper's); surface: "
-                      "RMS distance of the mean point to each pass's cloud")  # fmt: skip
+                      "RMS distance of the mean point to each pass's cloud; tta: the surface "
+                      "std over the passes and over the input seen at other yaws")  # fmt: skip
     comp.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                       help=UP_HELP)  # fmt: skip
     comp.set_defaults(func=_cmd_complete)

@@ -25,7 +25,7 @@ from jaxgrasp.data.observe import Observation, ViewRejected, observe
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.detect import DetectConfig, GraspResult, detect_grasps
 from jaxgrasp.models import CompletionResult, complete, default_checkpoint_dir, load_checkpoint
-from jaxgrasp.models.inference import DEFAULT_NUM_SAMPLES, MIN_POINTS
+from jaxgrasp.models.inference import DEFAULT_NUM_SAMPLES, MIN_POINTS, STD_KINDS
 from jaxgrasp.validate import check_count
 
 __all__ = [
@@ -33,8 +33,6 @@ __all__ = [
     "complete_files", "load_completion", "load_models", "object_completion", "observe",
     "perceive",
 ]  # fmt: skip
-
-STD_KINDS = ("point", "surface")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,8 +42,8 @@ class PerceiveConfig:
     detect: the grasp detection (`DetectConfig`: scorer, W_u, ...). num_samples: the MC
     dropout passes T (the paper: 60). dropout: False completes with one deterministic pass
     (the 3DSGrasp baseline): the grasps then get no std. std_kind: "point" (the paper's
-    per-point std) or "surface" (`models.complete`). keep_samples: keep the T passes, and
-    give them to the detector for the robust score.
+    per-point std), "surface" or "tta" (`models.inference.STD_KINDS`). keep_samples: keep
+    the T passes, and give them to the detector for the robust score.
     """
 
     detect: DetectConfig = DetectConfig()

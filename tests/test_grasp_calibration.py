@@ -82,3 +82,20 @@ def test_one_placement_of_the_box_end_to_end(tiny_checkpoint, menagerie_root, tm
     assert np.all(d[k + "n_pred"] <= d[k + "n_box"])
     again = GC.run_object("box", config, None, {}, tmp_path)  # stored: nothing runs again
     np.testing.assert_array_equal(again[k + "outcome"], d[k + "outcome"])
+
+
+def test_fitted_w_u_is_the_models_exchange_rate():
+    """Success drawn from logit 2 S - 3 U within placements: the fitted W_u is about 3 / 2,
+    and 0 when U does not lower the odds."""
+    rng = np.random.default_rng(3)
+    placements, n = 300, 12
+    s, u = rng.normal(size=(placements, n)), rng.normal(size=(placements, n))
+    base = rng.normal(size=(placements, 1))  # placements easy or hard as a whole
+    hold = rng.random((placements, n)) < 1 / (1 + np.exp(-(2 * s - 3 * u + base)))
+    d = {"gpd/score": s, "gpd/robust": s, "gpd/feasible": np.ones((placements, n), bool),
+         "gpd/outcome": np.where(hold, 0, GC.OUTCOMES.index("dropped"))}  # fmt: skip
+    for v in GC.VARIANTS:
+        d[f"gpd/u/{v}"] = u if v == "point/sum" else -u
+    fit = R.fit_w_u({"x": d}, "gpd")
+    assert fit["w_u"] == pytest.approx(1.5, rel=0.2) and fit["grasps"] == placements * n
+    assert R.fit_w_u({"x": d}, "gpd", "surface/sum")["w_u"] == 0.0

@@ -180,6 +180,22 @@ def test_surface_std_matches_a_kd_tree_and_bounds_the_point_std(model, partial_c
         complete(model, partial_cloud, 0, num_samples=2, std_kind="normal")
 
 
+def test_tta_std_adds_other_yaws_and_keeps_the_plain_completion(model, partial_cloud, mc):
+    """std_kind "tta": the points and samples are the plain passes'; the std is the surface
+    std over them and over augmented views (other yaws, jitter), so it differs from the plain
+    surface std; inputs keep std 0; the same key gives the same result."""
+    key = jax.random.key(0)
+    tta = complete(model, partial_cloud, key, num_samples=T, std_kind="tta", return_samples=True)
+    np.testing.assert_array_equal(np.asarray(tta.points), np.asarray(mc.points))
+    np.testing.assert_array_equal(np.asarray(tta.samples), np.asarray(mc.samples))
+    surf = complete(model, partial_cloud, key, num_samples=T, std_kind="surface")
+    inp, std = np.asarray(tta.is_input), np.asarray(tta.std)
+    assert np.all(std[inp] == 0.0) and np.all(np.isfinite(std)) and std[~inp].min() >= 0.0
+    assert not np.allclose(std, np.asarray(surf.std))
+    again = complete(model, partial_cloud, key, num_samples=T, std_kind="tta")
+    np.testing.assert_array_equal(np.asarray(again.std), std)
+
+
 def test_model_argument_checked(model, partial_cloud):
     split = nnx.split(model)
     a = complete(split, partial_cloud, 0, num_samples=2)

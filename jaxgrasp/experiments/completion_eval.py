@@ -3,8 +3,8 @@
 Each partial view is completed four ways: (a) the partial alone, (b) mirror symmetry about
 the best vertical plane, (c) the deterministic network (one pass, dropout off), (d) the MC
 mean (T passes). Per view: CD-L1 (m), CD-L2 (m^2), F-score@1cm of each, and for the MC
-std of the predicted points (the paper's per-point std and the surface std of
-`models.complete(..., std_kind="surface")`): Spearman with the distance to the true surface,
+std of the predicted points (the paper's per-point std, the surface std and the TTA std of
+`models.complete(..., std_kind=...)`): Spearman with the distance to the true surface,
 AUSE, and the mean std on the camera side and the far side (mm).
 """
 
@@ -26,6 +26,18 @@ METHODS = {
 }
 
 
+# The std estimators compared (`models.inference.STD_KINDS`) and their table columns.
+ESTIMATOR_COLUMNS = {"calibration": "point std (paper)", "calibration_surface": "surface std",
+                     "calibration_tta": "TTA std"}  # fmt: skip
+CALIBRATION_ROWS = (
+    ("spearman", "Spearman(std, distance to surface)", "{:.3f}"),
+    ("ause", "AUSE (lower is better)", "{:.3f}"),
+    ("std_mean_mm", "mean std (mm)", "{:.2f}"),
+    ("std_near_mm", "mean std, camera side (mm)", "{:.2f}"),
+    ("std_far_mm", "mean std, far side (mm)", "{:.2f}"),
+)
+
+
 def evaluate_view(model, view, key, num_samples: int, intr) -> dict:
     """One view's row: {method: {cd_l1, cd_l2, fscore}, "calibration": {...},
     "calibration_surface": {...}} (see the module docstring)."""
@@ -44,7 +56,10 @@ def evaluate_view(model, view, key, num_samples: int, intr) -> dict:
     err = cKDTree(gt).query(pts, workers=-1)[0]
     pred = ~is_input
     surface = np.where(is_input, 0.0, np.asarray(surface_std(mc.points, mc.samples)))
-    for name, std in (("calibration", np.asarray(mc.std)), ("calibration_surface", surface)):
+    tta = complete(model, partial, key, num_samples=num_samples, std_kind="tta")
+    stds = {"calibration": np.asarray(mc.std), "calibration_surface": surface,
+            "calibration_tta": np.asarray(tta.std)}  # fmt: skip
+    for name, std in stds.items():
         near, far = M.far_side_ratio(pts, std, is_input, np.asarray(view.T_world_cam)[:3, 3])
         row[name] = {
             "spearman": M.spearman_std_error(std[pred], err[pred]),
@@ -91,16 +106,13 @@ def table(rows: list[dict]) -> str:
     for key, label in METHODS.items():
         l1, l2 = _mean(rows, key, "cd_l1") * 1e3, _mean(rows, key, "cd_l2") * 1e3
         lines.append(f"| {label} | {l1:.2f} | {l2:.4f} | {_mean(rows, key, 'fscore'):.3f} |")
-    c = lambda k: _mean(rows, "calibration", k)
-    s = lambda k: _mean(rows, "calibration_surface", k)
-    lines += ["", "| calibration (MC std, predicted points) | point std (paper) | surface std |",
-              "|---|---:|---:|",
-              f"| Spearman(std, distance to surface) | {c('spearman'):.3f} | {s('spearman'):.3f} |",
-              f"| AUSE (lower is better) | {c('ause'):.3f} | {s('ause'):.3f} |",
-              f"| mean std (mm) | {c('std_mean_mm'):.2f} | {s('std_mean_mm'):.2f} |",
-              f"| mean std, camera side (mm) | {c('std_near_mm'):.2f} | {s('std_near_mm'):.2f} |",
-              f"| mean std, far side (mm) | {c('std_far_mm'):.2f} | {s('std_far_mm'):.2f} |",
-              ]  # fmt: skip
+    kinds = [k for k in ESTIMATOR_COLUMNS if all(k in r for r in rows)]
+    lines += ["", "| calibration (MC std, predicted points) | "
+              + " | ".join(ESTIMATOR_COLUMNS[k] for k in kinds) + " |",
+              "|---|" + "---:|" * len(kinds)]  # fmt: skip
+    for key, label, fmt in CALIBRATION_ROWS:
+        lines.append(f"| {label} | " + " | ".join(fmt.format(_mean(rows, k, key))
+                                                  for k in kinds) + " |")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -260,3 +260,31 @@ def decile_figure(path: Path, summary: dict, variants=(PAPER_VARIANT, "surface/s
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=130, format="png")
     plt.close(fig)
+
+
+def _centred(x: np.ndarray, groups) -> np.ndarray:
+    """x (n, d) less its mean within each placement: what a re-ranking inside a placement
+    sees (placements that are easy or hard as a whole drop out)."""
+    out = x.astype(float).copy()
+    for g in groups:
+        out[g] -= out[g].mean(0)
+    return out
+
+
+def fit_w_u(done: dict[str, dict], scorer: str, variant: str = PAPER_VARIANT) -> dict:
+    """The W_u that puts U on the scale of S for one scorer: a logistic model of success on
+    (S, U), both centred within each placement and standardised, fitted on `done` (never the
+    evaluation objects); S - W_u * U then orders grasps as the model's logit does:
+    W_u = -(b_U / sd_U) / (b_S / sd_S); 0 when U does not lower the odds (b_U >= 0), None
+    when S does not raise them but U lowers them (rank by -U alone). Returns {"w_u", "b_s",
+    "b_u" (per standard deviation), "sd_s", "sd_u", "grasps", "placements", "objects"}."""
+    t = grasp_table(done, scorer)
+    groups = _groups(t)
+    x = _centred(np.stack([t["score"], t[f"u/{variant}"]], axis=1), groups)
+    sd = np.maximum(x.std(0), 1e-12)
+    w = logistic_fit(x / sd, t["success"].astype(float))
+    b_s, b_u = float(w[1]), float(w[2])
+    w_u = 0.0 if b_u >= 0 else (-(b_u / sd[1]) / (b_s / sd[0]) if b_s > 0 else None)
+    return {"w_u": w_u, "b_s": b_s, "b_u": b_u, "sd_s": float(sd[0]),
+            "sd_u": float(sd[1]), "grasps": int(len(x)), "placements": len(groups),
+            "objects": sorted(done), "variant": variant, "scorer": scorer}  # fmt: skip

@@ -114,8 +114,21 @@ def prepare_partial(points, num_input: int, seed: int = 0) -> tuple[np.ndarray, 
     return padded, mask
 
 
-STD_KINDS = ("point", "surface")
+# The per-point uncertainty estimators of `complete`:
+#   point    the paper's: each output point's spread over the T dropout passes
+#   surface  the RMS over the passes of the distance from each mean point to that pass's
+#            cloud: disagreement about where the surface is, not about point order
+#   tta      the surface std over the T passes and, besides them, over passes of the input
+#            seen at other yaws with a small jitter (test-time augmentation): TTA_VIEWS - 1
+#            more encodings of the rotated input, each decoded with its own dropout keys
+STD_KINDS = ("point", "surface", "tta")
 SURFACE_CHUNK = 64  # mean points per step of the surface-std search: (64, T, D) distances
+# Test-time augmentation: yaws 360 deg * k / TTA_VIEWS about z in the network frame (k > 0;
+# k = 0 is the plain passes); the network saw every yaw in training, so disagreement between
+# views is what it does not know. Jitter: Gaussian, in units of the normalised cloud's
+# radius (0.005 is 0.5 mm on a 10 cm object, below the sensor's noise).
+TTA_VIEWS = 4
+TTA_JITTER = 0.005
 
 
 @jax.jit
@@ -167,6 +180,9 @@ def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_
     mean = jnp.mean(dense, axis=0)
     if std_kind == "surface":
         std = surface_std(mean, dense)
+    elif std_kind == "tta":
+        views = _augmented_views(model, graphdef, params, x_in, key, num_samples, dropout)
+        std = surface_std(mean, jnp.concatenate([dense, views]))
     else:
         std = jnp.sqrt(jnp.mean(jnp.sum(jnp.square(dense - mean), axis=-1), axis=0))
     std = jnp.where(is_input, 0.0, std)
@@ -176,6 +192,35 @@ def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_
         samples = samples.at[:, cfg.num_folded :].set(partial)
     return CompletionResult(points, std * scale, is_input, samples, partial, center, scale,
                             jnp.eye(3, dtype=jnp.float32))  # fmt: skip
+
+
+def _rot_z(angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
+                      jnp.stack([zero, zero, one])])  # fmt: skip
+
+
+def _augmented_views(model, graphdef, params, x_in, key, num_samples: int, dropout: bool):
+    """Dense clouds ((TTA_VIEWS - 1) * m, D, 3) in the network frame of the plain passes:
+    the normalised input x_in (P, 3) rotated by each other TTA yaw and jittered, encoded,
+    decoded with m = max(1, num_samples // TTA_VIEWS) dropout keys, and rotated back."""
+    cfg = model.cfg
+    m = max(1, num_samples // TTA_VIEWS)
+    angles = 2.0 * jnp.pi * jnp.arange(1, TTA_VIEWS, dtype=jnp.float32) / TTA_VIEWS
+
+    def view(angle, k):
+        R = _rot_z(angle)
+        k_jit, k_drop = jax.random.split(k)
+        x = x_in @ R.T + TTA_JITTER * jax.random.normal(k_jit, x_in.shape, x_in.dtype)
+        state = model.encode(x)
+        keys = jax.random.split(k_drop, m)
+        _, dense = mc_decode(graphdef, params, state, keys, deterministic=not dropout)
+        return dense.at[:, cfg.num_folded :].set(x) @ R
+
+    keys = jax.random.split(jax.random.fold_in(key, 1), TTA_VIEWS - 1)
+    views = jax.vmap(view)(angles, keys)
+    return views.reshape(-1, *views.shape[2:])
 
 
 def up_rotation(up) -> np.ndarray:
@@ -267,8 +312,11 @@ def complete(
       std_kind: "point" (the paper's): point i's spread over the passes, sqrt(mean_t
         ||x_t,i - mean_i||^2). "surface": sqrt(mean_t d(mean_i, pass t)^2), the distance from
         the mean point to the nearest point of each pass; it ignores points sliding along the
-        surface and tracks the error better (eval/completion.py reports both). Input points
-        have std 0 in both.
+        surface and tracks the error better (eval/completion.py reports them all). "tta":
+        the surface std over the passes and over TTA_VIEWS - 1 augmented views of the input
+        (other yaws, a small jitter), each decoded with num_samples // TTA_VIEWS dropout keys
+        in the same call; the points and samples are the plain passes'. Input points have
+        std 0 in all.
       up: (3,) the up direction (against gravity) in the cloud's frame, e.g. for a cloud in
         the camera frame T_world_cam[:3, :3].T @ (0, 0, 1) = T_world_cam[2, :3]. None: the
         frame is z up. The network sees the cloud rotated to z up (`up_rotation`); every
