@@ -10,6 +10,8 @@ import os
 import sys
 from collections.abc import Sequence
 
+from jaxgrasp import cli_grasp
+from jaxgrasp.cli_grasp import EXIT_NO_GRASP  # noqa: F401 (documented exit codes)
 from jaxgrasp.compile_cache import enable_compile_cache
 from jaxgrasp.errors import InputError
 
@@ -64,89 +66,6 @@ def _cmd_data_download(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_complete(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from jaxgrasp.perception import complete_files
-
-    if (args.out is None) == (args.out_dir is None):
-        raise InputError("give exactly one of --out FILE (one input) or --out-dir DIR")
-    if args.out is not None:
-        if len(args.inputs) != 1:
-            raise InputError(f"--out takes one input, got {len(args.inputs)}: use --out-dir")
-        outputs = [Path(args.out)]
-    else:
-        outputs = [Path(args.out_dir) / f"{Path(p).stem}.npz" for p in args.inputs]
-        if len(set(outputs)) != len(outputs):
-            raise InputError("two inputs share a file name stem; their outputs would collide")
-    if args.num_samples < 1:
-        raise InputError(f"--num-samples must be at least 1, got {args.num_samples}")
-    written = complete_files(args.inputs, outputs, args.checkpoint, args.seed,
-                             args.num_samples, args.save_samples, args.std, args.up)  # fmt: skip
-    for path in written:
-        print(f"wrote {path}")
-    return 0
-
-
-def _grasps_of_input(args: argparse.Namespace, config, scorer_model):
-    """The GraspResult of `jaxgrasp grasp`'s input: a completion file's points and std, or a
-    raw cloud as it is or completed first (--complete)."""
-    from jaxgrasp.completion_io import is_completion_file, read_grasp_input
-    from jaxgrasp.grasp.candidates import MIN_POINTS
-    from jaxgrasp.grasp.detect import detect_grasps
-
-    if not args.complete:
-        points, std, _ = read_grasp_input(args.input, min_points=MIN_POINTS)
-        if args.uncertainty and std is None:
-            raise InputError(
-                f"{args.input}: --uncertainty needs per-point std: pass a completion .npz "
-                "(jaxgrasp complete) or add --complete"
-            )
-        return detect_grasps(points, std, config, key=args.seed, scorer_model=scorer_model)
-    from jaxgrasp.data.cloud_io import read_cloud
-    from jaxgrasp.models.inference import MIN_POINTS as MIN_PARTIAL
-    from jaxgrasp.perception import PerceiveConfig, load_completion, perceive
-
-    if is_completion_file(args.input):
-        raise InputError(f"{args.input}: already a completion file (points + std); "
-                         "drop --complete")  # fmt: skip
-    perception = PerceiveConfig(detect=config, num_samples=args.num_samples)
-    cloud = read_cloud(args.input, min_points=MIN_PARTIAL)
-    model, _, message = load_completion(args.checkpoint)
-    if model is None:
-        raise InputError(message)
-    return perceive(cloud, model, args.seed, perception, up=args.up,
-                    scorer_model=scorer_model).grasps  # fmt: skip
-
-
-def _cmd_grasp(args: argparse.Namespace) -> int:
-    import json
-
-    from jaxgrasp.grasp import grasp_json as gj
-    from jaxgrasp.grasp.candidates import CandidateConfig
-    from jaxgrasp.grasp.detect import DetectConfig
-    from jaxgrasp.grasp.scorers import load_scorer
-
-    if args.top < 1:
-        raise InputError(f"--top must be at least 1, got {args.top}")
-    if args.candidate_samples < 1:
-        raise InputError(f"--candidate-samples must be at least 1, got {args.candidate_samples}")
-    if args.up is not None and not args.complete:
-        raise InputError("--up goes with --complete (it orients the cloud for the network)")
-    config = DetectConfig(scorer=args.scorer, num=args.num, w_u=args.w_u,
-                          uncertainty=args.uncertainty, reduction=args.reduction,
-                          candidates=CandidateConfig(num_samples=args.candidate_samples),
-                          support_plane=args.support_plane)  # fmt: skip
-    model = load_scorer(args.scorer, args.scorer_weights)  # before any work: weights exist
-    result = _grasps_of_input(args, config, model)
-    if args.out is not None:
-        gj.write_grasp_json(args.out, result)
-    print(json.dumps(gj.to_json(result)) if args.json else gj.format_table(result, args.top))
-    if len(result) == 0:
-        print(f"jaxgrasp: no grasp found: {result.message}", file=sys.stderr)
-    return 0
-
-
 def _cmd_sim(args: argparse.Namespace) -> int:
     import json
 
@@ -172,6 +91,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 def _cmd_view(args: argparse.Namespace) -> int:
     from jaxgrasp.data.scene import TABLE_PLANE
     from jaxgrasp.grasp.scorers import load_scorer
+    from jaxgrasp.inputs import up_vector
     from jaxgrasp.perception import object_completion
     from jaxgrasp.viz.viewer import import_viser, serve
 
@@ -196,7 +116,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
         completion, plane, title = args.result, args.support_plane, None
     handle = serve(completion, args.grasps, top=args.top, scorer=args.scorer,
                    num_candidates=args.candidates, w_u=args.w_u, seed=args.seed,
-                   support_plane=plane, scorer_weights=weights, up=args.up,
+                   support_plane=plane, scorer_weights=weights, up=up_vector(args.up),
                    host=args.host, port=args.port, title=title, block=False)  # fmt: skip
     print(f"jaxgrasp view: open {handle.url} (Ctrl+C to stop)", flush=True)
     handle.wait()
@@ -207,9 +127,24 @@ SCORER_HELP = (
     "grasp scorer (jaxgrasp.grasp.scorers): antipodal (no weights, the default), gpd or "
     "pointnet (the shipped weights unless --scorer-weights)"
 )
+def _add_scene_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", default="auto", choices=("auto", "yes", "no"),
+                   help="a raw scene (a table and objects, any frame): find the table, up and "
+                   "the objects, complete all of them; auto: depth images and clouds wider "
+                   "than 0.5 m")  # fmt: skip
+    p.add_argument("--object", type=int, default=None, metavar="N",
+                   help="of a scene, only object N (0 = the largest); default all")
+    p.add_argument("--camera-pose", default=None, metavar="FILE",
+                   help="T_world_cam of a camera-frame cloud (4x4 .npy or text): up from it")
+    for k in ("fx", "fy", "cx", "cy"):
+        p.add_argument(f"--{k}", type=float, default=None,
+                       help=f"a depth PNG's intrinsics: {k} in pixels")  # fmt: skip
+
+
 UP_HELP = (
-    "the up direction in the cloud's frame (default 0 0 1: z up); a camera-frame cloud: "
-    "the third row of T_world_cam's rotation"
+    "the up direction in the cloud's frame, 3 numbers or an axis (+x ... -z); default: z up, "
+    "or for a scene the table's normal; a camera-frame cloud: the third row of T_world_cam's "
+    "rotation (or --camera-pose)"
 )
 
 
@@ -229,7 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_cmd_demo)
 
     comp = sub.add_parser("complete", help="complete partial clouds with MC dropout uncertainty")
-    comp.add_argument("inputs", nargs="+", help=".ply, .pcd, .npy or .npz clouds, in meters")
+    comp.add_argument("inputs", nargs="+", help=".ply, .pcd, .npy or .npz clouds in meters (one "
+                      "object each, or scenes: --scene), or depth images (.png, .npz)")
     comp.add_argument("--out", default=None, help="output .npz (one input)")
     comp.add_argument("--out-dir", default=None, help="folder for <stem>.npz per input")
     comp.add_argument("--seed", type=int, default=0)
@@ -240,13 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
                       help="point: each point's spread over the passes (the paper's); surface: "
                       "RMS distance of the mean point to each pass's cloud; tta: the surface "
                       "std over the passes and over the input seen at other yaws")  # fmt: skip
-    comp.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                      help=UP_HELP)  # fmt: skip
-    comp.set_defaults(func=_cmd_complete)
+    comp.add_argument("--up", nargs="+", default=None, metavar="UP", help=UP_HELP)
+    _add_scene_args(comp)
+    comp.set_defaults(func=cli_grasp.complete_command)
 
     gr = sub.add_parser("grasp", help="grasps of a cloud, rescored by its uncertainty")
-    gr.add_argument("input", help="completion .npz (points + std), or a .ply/.pcd/.npy/.npz cloud")
-    gr.add_argument("--uncertainty", action="store_true", help="rescore by the std (Algorithm 1)")
+    gr.add_argument("input", help="completion .npz (points + std), a .ply/.pcd/.npy/.npz cloud "
+                    "(one object, or a scene: --scene), or a depth image (.png with --fx --fy "
+                    "--cx --cy, or .npz with depth and K)")
+    gr.add_argument("--uncertainty", action=argparse.BooleanOptionalAction, default=None,
+                    help="rescore by the std (Algorithm 1); default: whenever the input has a "
+                    "std (a completion file, --complete, a scene)")  # fmt: skip
     gr.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
     gr.add_argument("--num", type=int, default=15, help="grasps kept and rescored (paper: 15)")
     gr.add_argument("--top", type=int, default=5, help="grasps shown in the table")
@@ -260,8 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--complete", action="store_true", help="complete a raw cloud first")
     gr.add_argument("--checkpoint", default=None, help="completion checkpoint for --complete")
     gr.add_argument("--num-samples", type=int, default=60, help="MC passes T for --complete")
-    gr.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                    help=UP_HELP)  # fmt: skip
+    gr.add_argument("--up", nargs="+", default=None, metavar="UP", help=UP_HELP)
+    _add_scene_args(gr)
     gr.add_argument("--candidate-samples", type=int, default=500, help="GPD's num_samples")
     gr.add_argument("--seed", type=int, default=0)
     gr.add_argument("--support-plane", type=float, nargs=4, default=None,
@@ -269,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(a, b, c) toward the object, in the cloud's frame: hands reaching below it "
                     "are removed (world frame of jaxgrasp data: 0 0 1 0)")  # fmt: skip
     gr.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
-    gr.set_defaults(func=_cmd_grasp)
+    gr.set_defaults(func=cli_grasp.grasp_command)
 
     sim = sub.add_parser("sim", help="grasp trials in MuJoCo: Gen3 + 2F-85, success and cause")
     sim.add_argument("--object", default="box", help="built-in, procedural or YCB object name")
@@ -312,8 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--support-plane", type=float, nargs=4, default=None,
                       metavar=("A", "B", "C", "D"), help="the table in the file's frame, as for "
                       "jaxgrasp grasp (--object: 0 0 1 0)")  # fmt: skip
-    view.add_argument("--up", default="+z", choices=("+x", "-x", "+y", "-y", "+z", "-z"),
-                      help="the scene's up axis (a camera-frame cloud: -y)")  # fmt: skip
+    view.add_argument("--up", nargs="+", default=["+z"], metavar="UP",
+                      help="the scene's up direction (default +z; a camera-frame cloud: -y)")
     view.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
     view.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
     view.set_defaults(func=_cmd_view)

@@ -4,6 +4,7 @@ them from cloud files is `perception.complete_files`."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import zipfile
 import zlib
@@ -15,9 +16,11 @@ from jaxgrasp.errors import InputError
 
 
 def completion_arrays(
-    result, seed: int, num_samples: int, checkpoint_info: dict, std_kind: str = "point"
+    result, seed: int, num_samples: int, checkpoint_info: dict, std_kind: str = "point",
+    support_plane=None,
 ) -> dict:
-    """The arrays of a completion file from a CompletionResult (all in the caller's frame)."""
+    """The arrays of a completion file from a CompletionResult (all in the caller's frame);
+    support_plane (4,): the table of a scene the object was found on, kept for its grasps."""
     out = {
         "points": np.asarray(result.points, np.float32),
         "std": np.asarray(result.std, np.float32),
@@ -33,6 +36,8 @@ def completion_arrays(
     }
     if result.samples is not None:
         out["samples"] = np.asarray(result.samples, np.float16)
+    if support_plane is not None:
+        out["support_plane"] = np.asarray(support_plane, np.float32)
     return out
 
 
@@ -67,20 +72,40 @@ def is_completion_file(path: str | os.PathLike) -> bool:
         return False
 
 
-def read_grasp_input(path: str | os.PathLike, min_points: int = 2):
-    """(points (N, 3), std (N,) or None, is_completion) of the input of `jaxgrasp grasp`, in
-    meters and the file's frame: a completion .npz gives its MC mean points and per-point
-    std; a raw cloud (.ply, .pcd, .npy, .npz) its points and std None (unknown). InputError
-    for a missing or malformed file, or fewer than `min_points` points."""
+@dataclasses.dataclass(frozen=True)
+class GraspInput:
+    """The input of `jaxgrasp grasp` or `complete`, in meters and the file's frame.
+
+    points (N, 3); std (N,) or None (not a completion); kind: "completion", "cloud" or
+    "depth" (a depth image, back-projected: the camera's frame); support_plane (4,) or None:
+    the table a scene's completion file was completed on."""
+
+    points: np.ndarray
+    std: np.ndarray | None
+    kind: str
+    support_plane: np.ndarray | None = None
+
+
+def read_grasp_input(path: str | os.PathLike, min_points: int = 2, fx=None, fy=None,
+                     cx=None, cy=None) -> GraspInput:  # fmt: skip
+    """A completion .npz (its MC mean points and per-point std), a depth image (.png, or
+    .npz with depth and K: `data.depth_io.read_depth`, fx ... cy its intrinsics) or a raw
+    cloud (.ply, .pcd, .npy, .npz). InputError for a missing or malformed file, or fewer than
+    `min_points` points."""
     from jaxgrasp.data.cloud_io import read_cloud
+    from jaxgrasp.data.depth_io import is_depth_file, read_depth
     from jaxgrasp.validate import check_cloud
 
     path = Path(path)
+    if is_depth_file(path):
+        points, _ = read_depth(path, fx, fy, cx, cy)
+        return GraspInput(check_cloud(points, str(path), min_points), None, "depth")
     if not is_completion_file(path):
-        return read_cloud(path, min_points=min_points), None, False
+        return GraspInput(read_cloud(path, min_points=min_points), None, "cloud")
     data = load_completion(path)
     points = check_cloud(data["points"], f"{path}: points", min_points=min_points)
     std = np.asarray(data["std"], np.float32)
     if std.shape != (len(points),):
         raise InputError(f"{path}: std has shape {std.shape}, expected ({len(points)},)")
-    return points, std, True
+    plane = data.get("support_plane")
+    return GraspInput(points, std, "completion", None if plane is None else np.asarray(plane))

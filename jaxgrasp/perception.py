@@ -22,16 +22,17 @@ import jax
 import numpy as np
 
 from jaxgrasp.data.observe import Observation, ViewRejected, observe
+from jaxgrasp.data.scene_segment import SceneSegments, segment_scene
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.detect import DetectConfig, GraspResult, detect_grasps
 from jaxgrasp.models import CompletionResult, complete, default_checkpoint_dir, load_checkpoint
 from jaxgrasp.models.inference import DEFAULT_NUM_SAMPLES, MIN_POINTS, STD_KINDS
-from jaxgrasp.validate import check_count
+from jaxgrasp.validate import check_cloud, check_count
 
 __all__ = [
     "Observation", "PerceiveConfig", "Perceived", "ViewRejected", "complete_cloud",
     "complete_files", "load_completion", "load_models", "object_completion", "observe",
-    "perceive",
+    "perceive", "perceive_scene", "PerceivedScene", "complete_scene",
 ]  # fmt: skip
 
 
@@ -120,6 +121,76 @@ def perceive(
     return Perceived(np.asarray(cloud, np.float32), completion, points, std, grasps, seconds)
 
 
+@dataclasses.dataclass(frozen=True)
+class PerceivedScene:
+    """A scene's objects, each perceived, in the input cloud's frame (meters). segments: the
+    table plane, up and each object's point indices (`data.scene_segment.SceneSegments`);
+    indices: which objects (0 = the largest) were perceived; objects: their `Perceived`;
+    seconds: wall time per stage."""
+
+    segments: SceneSegments
+    indices: list[int]
+    objects: list[Perceived]
+    seconds: dict[str, float]
+
+
+def complete_scene(cloud, model, key=0, config: PerceiveConfig = PerceiveConfig(), *,
+                   sensor=(0.0, 0.0, 0.0), up=None, objects=None):  # fmt: skip
+    """`perceive_scene`'s first half: (segments, the picked objects' indices, their clouds,
+    keys and CompletionResults), all objects completed in one batched call."""
+    from jaxgrasp.models import complete_batch
+
+    pts = check_cloud(cloud, "cloud", min_points=MIN_POINTS)
+    base = jax.random.key(key) if isinstance(key, int | np.integer) else key
+    seed = int(np.asarray(jax.random.key_data(base), np.uint64).sum())  # RANSAC's draws
+    seg = segment_scene(pts, np.random.default_rng(seed), sensor, up)
+    picked = list(range(len(seg.objects))) if objects is None else list(objects)
+    if not picked or any(not 0 <= i < len(seg.objects) for i in picked):
+        raise InputError(f"object: the scene has {len(seg.objects)} object(s) (0 to "
+                         f"{len(seg.objects) - 1}), got {picked}")  # fmt: skip
+    clouds = [pts[seg.objects[i]] for i in picked]
+    keys = [jax.random.fold_in(base, i) for i in picked]
+    batch = jax.block_until_ready(complete_batch(
+        model, clouds, keys, num_samples=config.num_samples, dropout=config.dropout,
+        std_kind=config.std_kind, up=seg.up))  # fmt: skip
+    results = [jax.tree.map(lambda a, j=j: a[j], batch) for j in range(len(picked))]
+    return seg, picked, clouds, keys, results
+
+
+def perceive_scene(
+    cloud,
+    model,
+    key=0,
+    config: PerceiveConfig = PerceiveConfig(),
+    *,
+    sensor=(0.0, 0.0, 0.0),
+    up=None,
+    scorer_model=None,
+    objects=None,
+) -> PerceivedScene:
+    """Perceive every object of a raw tabletop scene (N, 3) m in any frame, the camera's
+    included: the table plane by RANSAC, up from its normal (toward `sensor`, the camera's
+    position: the origin of a camera-frame cloud), the objects on it
+    (`data.scene_segment.segment_scene`); all objects completed in one batched call
+    (`models.complete_batch`, with that up) and their grasps detected with the table as the
+    support plane. up (3,): the up direction when known (a camera pose), which the plane
+    search then follows. objects: indices (largest object = 0) to perceive, None for all.
+    The robust score needs each pass and is left out here. InputError for a bad cloud, no
+    table or no object on it.
+    """
+    t = time.perf_counter()
+    seg, picked, clouds, keys, results = complete_scene(cloud, model, key, config,
+                                                        sensor=sensor, up=up, objects=objects)
+    seconds = {"segmentation and completion": time.perf_counter() - t}
+    detect = dataclasses.replace(config.detect, support_plane=tuple(seg.plane))
+    cfg = dataclasses.replace(config, detect=detect, keep_samples=False)
+    t = time.perf_counter()
+    found = [perceive(c, model, k, cfg, scorer_model=scorer_model, completion=r)
+             for c, k, r in zip(clouds, keys, results, strict=True)]  # fmt: skip
+    seconds["grasps"] = time.perf_counter() - t
+    return PerceivedScene(seg, picked, found, seconds)
+
+
 def complete_cloud(cloud, model, key=0, config: PerceiveConfig = PerceiveConfig(), *,
                    up=None) -> CompletionResult:  # fmt: skip
     """`perceive`'s completion alone: `models.complete` of the cloud with the config's passes,
@@ -179,11 +250,12 @@ def object_completion(name: str, seed: int = 0, passes: int = DEFAULT_NUM_SAMPLE
 
 def complete_files(inputs, outputs, checkpoint=None, seed: int = 0,
                    num_samples: int = DEFAULT_NUM_SAMPLES, save_samples: bool = False,
-                   std_kind: str = "point", up=None) -> list[Path]:  # fmt: skip
+                   std_kind: str = "point", up=None, model=None) -> list[Path]:  # fmt: skip
     """Complete each input cloud file into its output completion file (.npz), with one
     loaded model (`jaxgrasp complete`): num_samples MC passes (1: one deterministic pass),
-    the samples kept when asked, std_kind, up as in `models.complete`. All inputs are read
-    and checked before any work, so a bad file writes nothing."""
+    the samples kept when asked, std_kind, up as in `models.complete`; model: a loaded
+    (model, info) pair instead of the checkpoint. All inputs are read and checked before any
+    work, so a bad file writes nothing."""
     from jaxgrasp.atomic import write_npz
     from jaxgrasp.completion_io import completion_arrays
     from jaxgrasp.data.cloud_io import read_cloud
@@ -191,7 +263,11 @@ def complete_files(inputs, outputs, checkpoint=None, seed: int = 0,
     if len(inputs) != len(outputs):
         raise InputError("one output per input is needed")
     clouds = [read_cloud(p, min_points=MIN_POINTS) for p in inputs]
-    model, _, info = load_checkpoint(Path(checkpoint) if checkpoint else default_checkpoint_dir())
+    if model is None:
+        path = Path(checkpoint) if checkpoint else default_checkpoint_dir()
+        model, _, info = load_checkpoint(path)
+    else:
+        model, info = model
     config = PerceiveConfig(num_samples=num_samples, dropout=num_samples > 1,
                             std_kind=std_kind, keep_samples=save_samples)  # fmt: skip
     written = []

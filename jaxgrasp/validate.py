@@ -56,9 +56,34 @@ def check_extent(extent: float, name: str) -> None:
     """InputError when a cloud's largest extent (m) is over MAX_EXTENT_M: millimetres."""
     if extent > MAX_EXTENT_M:
         raise InputError(
-            f"{name}: extent {extent:.1f} exceeds {MAX_EXTENT_M:.0f} m; "
-            "values look like millimetres, pass meters (divide by 1000)"
+            f"{name}: spans {extent:.1f} in its units, more than {MAX_EXTENT_M:.0f} m if "
+            f"those are meters; the values look like millimetres ({extent:.0f} mm = "
+            f"{extent / 1000:.3g} m): pass meters (divide by 1000)"
         )
+
+
+# An object the 2F-85 can take lies between these sizes (m, its largest extent): the gripper
+# opens 85 mm and a tabletop object is at most about half a metre across.
+MIN_OBJECT_EXTENT_M = 0.01
+MAX_OBJECT_EXTENT_M = 0.5
+
+
+def object_extent_problem(points, name: str) -> str | None:
+    """Why a cloud (N, 3) m given as one object is not one (its largest extent over
+    MAX_OBJECT_EXTENT_M or under MIN_OBJECT_EXTENT_M), naming the likely cause and what to
+    pass; None when its size is an object's."""
+    pts = np.asarray(points, np.float64)
+    extent = float((pts.max(axis=0) - pts.min(axis=0)).max())
+    if extent > MAX_OBJECT_EXTENT_M:
+        return (f"{name}: spans {extent:.2f} m, more than any object the gripper can take "
+                f"({MAX_OBJECT_EXTENT_M} m): a cloud normalised to the unit sphere spans about "
+                "2 (pass it in meters), and a whole scene (a table, a room) needs its objects "
+                "found first: pass --scene (perception.perceive_scene)")  # fmt: skip
+    if extent < MIN_OBJECT_EXTENT_M:
+        return (f"{name}: spans {extent * 1000:.1f} mm, less than the "
+                f"{MIN_OBJECT_EXTENT_M * 1000:.0f} mm of anything the gripper can grasp: a "
+                "cloud scaled down (decimetres, a normalisation) must be passed in meters")
+    return None
 
 
 def check_points(points, name: str) -> None:

@@ -208,14 +208,18 @@ def test_cli_completion_file_with_uncertainty(files, capsys):
 
 
 def test_cli_zero_candidates_says_why(files, capsys):
-    """A 12 cm cube is wider than the 85 mm hand opens: exit 0, no grasp, the filters why."""
+    """A 12 cm cube is wider than the 85 mm hand opens: exit 3, no grasp, the filters why and
+    what to try."""
+    from jaxgrasp.cli_grasp import EXIT_NO_GRASP
+
     rc = main(["grasp", str(files / "cube.npy"), "--json", *SMALL])
-    assert rc == 0
+    assert rc == EXIT_NO_GRASP == 3
     captured = capsys.readouterr()
     doc = json.loads(captured.out)
     assert doc["grasps"] == [] and doc["filters"]["aperture"] > 0
     assert sum(doc["filters"].values()) == CFG.num_samples * CFG.num_orientations
-    assert "no grasp found" in captured.err and "aperture" in captured.err
+    assert "no grasp found" in captured.err and "most were removed by aperture" in captured.err
+    assert "wider than the gripper opens" in captured.err
 
 
 def test_perceive_completes_then_detects(box, files, tiny_checkpoint, capsys):

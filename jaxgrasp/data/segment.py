@@ -155,6 +155,34 @@ def _voxel_centroids(pts: np.ndarray, size: float):
     return cent, inv
 
 
+def _voxel_components(pts: np.ndarray, radius: float):
+    """Cube centroids (V, 3) of edge radius / 2, each point's cube (N,), and each cube's
+    connected component (V,) when centroids closer than `radius` are linked."""
+    cent, vox = _voxel_centroids(pts, radius / 2)
+    nv = len(cent)
+    pairs = cKDTree(cent).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(nv, nv))
+    _, vlab = connected_components(graph, directed=False)
+    return cent, vox, vlab
+
+
+def cluster_labels(points, radius: float = CLUSTER_RADIUS_M, min_points: int = 1) -> np.ndarray:
+    """Euclidean clusters of `points` (N, 3) m at voxel resolution (as `largest_cluster`):
+    labels (N,) int, 0 for the largest cluster, 1 for the next, ...; -1 for points of
+    clusters under `min_points` points."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 0:
+        return np.zeros(0, np.int64)
+    _, vox, vlab = _voxel_components(pts, radius)
+    labels = vlab[vox]
+    sizes = np.bincount(labels)
+    order = np.argsort(-sizes, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    out = rank[labels]
+    return np.where(sizes[labels] >= min_points, out, -1)
+
+
 def largest_cluster(
     points,
     radius: float = CLUSTER_RADIUS_M,
@@ -174,11 +202,7 @@ def largest_cluster(
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) == 0:
         return np.zeros(0, dtype=bool)
-    cent, vox = _voxel_centroids(pts, radius / 2)
-    nv = len(cent)
-    pairs = cKDTree(cent).query_pairs(radius, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(nv, nv))
-    _, vlab = connected_components(graph, directed=False)
+    cent, vox, vlab = _voxel_components(pts, radius)
     labels = vlab[vox]
     sizes = np.bincount(labels)
     main = int(np.argmax(sizes))

@@ -92,3 +92,42 @@ def format_table(result: GraspResult, top: int = 5) -> str:
     if len(result) == 0:
         lines.append("no grasp found")
     return "\n".join(lines)
+
+
+def scene_to_json(results, indices, num_points, support_plane, up) -> dict:
+    """The Grasp JSON of a scene: {"objects": [{"object": index (0 = the largest), "points":
+    its points, "grasps": [...], "filters": {...}}, ...], "support_plane": (4,), "up": (3,)},
+    all in the input's frame."""
+    objects = [{"object": int(i), "points": int(n), **to_json(r)}
+               for r, i, n in zip(results, indices, num_points, strict=True)]  # fmt: skip
+    return {"objects": objects, "support_plane": _floats(support_plane), "up": _floats(up)}
+
+
+# What to try when a filter removed most candidates (`candidates.FILTERS`, detect's "table",
+# PointNetGPD's "pointnet_points").
+_HINTS = {
+    "aperture": "the object is wider than the gripper opens (85 mm) where it was sampled: "
+                "check the units, or try more --candidate-samples for rims and handles",
+    "collision": "the fingers hit points wherever they go: remove the table and clutter "
+                 "(--scene) or outliers",
+    "table": "the hands would reach below the support plane: check that its normal points "
+             "toward the object",
+    "enclosure": "no points between the fingers: the cloud is sparse; pass more points or "
+                 "complete it (--complete)",
+    "antipodal": "no antipodal contacts on the cloud: complete it (--complete) or use "
+                 "--scorer pointnet",
+    "pointnet_points": "too few points in the closing region for PointNetGPD: complete the "
+                       "cloud (--complete) or use --scorer antipodal",
+    "sample": "the cloud has fewer points than the candidate samples",
+}  # fmt: skip
+
+
+def no_grasp_hint(result: GraspResult) -> str:
+    """One line for an empty result: the filter that removed most candidates, and what to
+    try."""
+    if not result.filters or max(result.filters.values()) == 0:
+        return f"no grasp found: {result.message}"
+    name = max(result.filters, key=result.filters.get)
+    hint = _HINTS.get(name, "")
+    return (f"no grasp found: {result.message}; most were removed by {name} "
+            f"({result.filters[name]}){': ' + hint if hint else ''}")  # fmt: skip

@@ -357,12 +357,13 @@ def complete_batch(
     dropout: bool = True,
     std_kind: str = "point",
     mesh=None,
+    up=None,
 ) -> CompletionResult:
     """`complete` of B partial clouds in one jitted call, each with its own key; with a
     `jaxgrasp.parallel.data_mesh` the clouds are split over its devices (padded to a
     multiple of them). Each cloud gets what `complete(model, cloud, key, ...)` gives it
-    (up to float rounding). Returns a CompletionResult whose arrays have a leading (B,) axis
-    (no samples).
+    (up to float rounding). up (3,): the clouds' common up direction, as for `complete`.
+    Returns a CompletionResult whose arrays have a leading (B,) axis (no samples).
     """
     graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
     keys = [_as_key(k) for k in keys]
@@ -375,8 +376,9 @@ def complete_batch(
     size = max(len(x) for x, _ in prepared)
     padded = np.zeros((len(prepared), size, 3), np.float32)
     mask = np.zeros((len(prepared), size), bool)
+    R = None if up is None else up_rotation(up)
     for i, (x, m) in enumerate(prepared):
-        padded[i, : len(x)], mask[i, : len(m)] = x, m
+        padded[i, : len(x)], mask[i, : len(m)] = x if R is None else x @ R.T, m
     key_arr = jnp.stack(keys)
     n = len(prepared)
     if mesh is not None:
@@ -389,4 +391,9 @@ def complete_batch(
         params = parallel.replicate(params, mesh)
     out = _complete_many(graphdef, params, padded, mask, key_arr, int(num_samples), bool(dropout),
                          std_kind)  # fmt: skip
-    return jax.tree.map(lambda a: a[:n], out)
+    out = jax.tree.map(lambda a: a[:n], out)
+    if R is None:
+        return out
+    R = jnp.asarray(R)
+    out = _rotated_back(out, R)
+    return dataclasses.replace(out, norm_rotation=jnp.broadcast_to(R, (n, 3, 3)))

@@ -278,7 +278,7 @@ def serve(
     seed: int = 0,
     support_plane=None,
     scorer_weights=None,
-    up: str = "+z",
+    up="+z",
     host: str = DEFAULT_HOST,
     port: int = DEFAULT_PORT,
     title: str | None = None,
@@ -300,7 +300,7 @@ def serve(
     for name, v, lo in (("top", top, 1), ("num_candidates", num_candidates, 1), ("port", port, 0)):
         if not isinstance(v, int | np.integer) or isinstance(v, bool) or not lo <= v <= 65535:
             raise InputError(f"{name}: expected an integer in [{lo}, 65535], got {v!r}")
-    vd.up_vector(up)
+    up = vd.up_vector(up)
     if isinstance(completion, dict):
         comp = vd.check_completion(completion, title or "completion")
     else:
@@ -309,7 +309,7 @@ def serve(
     g = _grasps(grasps, comp, scorer, num_candidates, w_u, seed, support_plane, scorer_weights)
     server = viser.ViserServer(host=host, port=port, label="jaxgrasp view")
     try:
-        server.scene.set_up_direction(up)
+        server.scene.set_up_direction(tuple(float(x) for x in up))
         pads = g.contact_points[np.argsort(-g.scores)[:top]].reshape(-1, 3)  # stems may stick out
         framed = np.concatenate([comp["points"], pads])
         position, look_at = vd.camera_view(framed, comp["partial"], up, CAMERA_FOV)

@@ -19,6 +19,7 @@ from jaxgrasp.grasp.checks import check_grasps
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, HandGeometry
 from jaxgrasp.grasp.rescore import RescoreResult, rescore_arrays
 from jaxgrasp.grasp.scorers import default_w_u
+from jaxgrasp.inputs import up_vector
 from jaxgrasp.validate import check_cloud, check_nonnegative
 from jaxgrasp.viz.grasps import gripper_lines
 
@@ -32,7 +33,6 @@ STD_CLIP_PERCENTILE = 99.0  # the colour bar's top: a few outliers do not wash o
 # cloud or frame.
 MAX_GRASP_OFFSET_M = 0.2
 STEM_M = 0.04  # length of the wireframe's stem behind the palm (the 2F-85's body), m
-UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -262,17 +262,8 @@ def gripper_segments(pose: np.ndarray, contact_points: np.ndarray,
     return np.concatenate([np.stack([ln[:-1], ln[1:]], axis=1) for ln in lines])
 
 
-def up_vector(up: str) -> np.ndarray:
-    """The unit vector of "+x" ... "-z"."""
-    if up not in UP_AXES:
-        raise InputError(f"up: expected one of {', '.join(UP_AXES)}, got {up!r}")
-    v = np.zeros(3)
-    v["xyz".index(up[1])] = 1.0 if up[0] == "+" else -1.0
-    return v
-
-
 def camera_view(
-    points: np.ndarray, partial: np.ndarray, up: str = "+z", fov: float = np.pi / 3
+    points: np.ndarray, partial: np.ndarray, up="+z", fov: float = np.pi / 3
 ) -> tuple[np.ndarray, np.ndarray]:
     """(position, look_at) (3,) m of a camera that frames `points` (the cloud and what else
     should be in view), in their frame: 30 degrees above the horizontal, its azimuth 60
