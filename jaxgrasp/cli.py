@@ -197,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "pads (weighted toward the finger pads)")  # fmt: skip
     gr.add_argument("--json", action="store_true", help="print the Grasp JSON instead")
     gr.add_argument("--out", default=None, help="also write the Grasp JSON to this file")
+    gr.add_argument("--figure", default=None, metavar="PNG",
+                    help="draw the top grasps (numbered by rank) over the cloud")
     gr.add_argument("--complete", action="store_true", help="complete a raw cloud first")
     gr.add_argument("--checkpoint", default=None, help="completion checkpoint for --complete")
     gr.add_argument("--num-samples", type=int, default=60, help="MC passes T for --complete")

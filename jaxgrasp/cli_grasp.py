@@ -126,9 +126,9 @@ def _detect_config(args):
 
 
 def _grasp_object(inp, args, config, scorer_model, up):
-    """The GraspResult of one object: a completion file's points and std (Algorithm 1
-    whenever there is a std, unless --no-uncertainty), or a raw cloud as it is or completed
-    first (--complete)."""
+    """([GraspResult], points, std) of one object: a completion file's points and std
+    (Algorithm 1 whenever there is a std, unless --no-uncertainty), or a raw cloud as it is
+    or completed first (--complete)."""
     import dataclasses
 
     from jaxgrasp import inputs
@@ -145,8 +145,8 @@ def _grasp_object(inp, args, config, scorer_model, up):
     if args.complete:
         model, _ = _completion_model(args.checkpoint)
         cfg = PerceiveConfig(detect=config, num_samples=args.num_samples)
-        return perceive(inp.points, model, args.seed, cfg, up=up,
-                        scorer_model=scorer_model).grasps  # fmt: skip
+        seen = perceive(inp.points, model, args.seed, cfg, up=up, scorer_model=scorer_model)
+        return [seen.grasps], seen.points, seen.std
     if args.uncertainty and inp.std is None:
         raise InputError(
             f"{args.input}: --uncertainty needs per-point std: pass a completion .npz "
@@ -154,7 +154,8 @@ def _grasp_object(inp, args, config, scorer_model, up):
         )
     if config.support_plane is None and inp.support_plane is not None:
         config = dataclasses.replace(config, support_plane=tuple(inp.support_plane))
-    return detect_grasps(inp.points, inp.std, config, key=args.seed, scorer_model=scorer_model)
+    result = detect_grasps(inp.points, inp.std, config, key=args.seed, scorer_model=scorer_model)
+    return [result], inp.points, inp.std
 
 
 def _grasp_scene(inp, args, config, scorer_model, up) -> dict:
@@ -168,6 +169,12 @@ def _grasp_scene(inp, args, config, scorer_model, up) -> dict:
     seen = perceive_scene(inp.points, model, args.seed, cfg, up=up, scorer_model=scorer_model,
                           objects=objects)  # fmt: skip
     results = [o.grasps for o in seen.objects]
+    if args.figure is not None:
+        from jaxgrasp.viz.grasps import plot_scene_grasps
+
+        plot_scene_grasps([o.points for o in seen.objects], [o.std for o in seen.objects],
+                          results, seen.indices, args.figure, top=args.top,
+                          up=seen.segments.up)  # fmt: skip
     return gj.scene_to_json(results, seen.indices, [len(o.cloud) for o in seen.objects],
                             seen.segments.plane, seen.segments.up), results  # fmt: skip
 
@@ -194,7 +201,11 @@ def grasp_command(args: argparse.Namespace) -> int:
     else:
         if args.object is not None:
             raise InputError("--object picks one of a scene's objects: add --scene")
-        results = [_grasp_object(inp, args, config, model, up)]
+        results, points, std = _grasp_object(inp, args, config, model, up)
+        if args.figure is not None:
+            from jaxgrasp.viz.grasps import plot_grasps
+
+            plot_grasps(points, std, results[0], args.figure, top=args.top)
         doc, tables = gj.to_json(results[0]), [gj.format_table(results[0], args.top)]
     if args.out is not None:
         write_json(args.out, doc)

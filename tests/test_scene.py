@@ -120,11 +120,12 @@ def test_command_line_grasps_each_object_of_clouds_and_depth_images(scene_files,
         assert [o["object"] for o in doc["objects"]] == [0, 1]
         assert all(len(o["grasps"]) > 0 for o in doc["objects"])
         np.testing.assert_allclose(doc["up"], docs["scene.npy"]["up"], atol=0.02)
-    # the camera pose gives up; --object picks one object
+    # the camera pose gives up; --object picks one object; --figure draws its grasps
+    fig = d / "grasps.png"
     assert main(["grasp", str(d / "scene.npy"), "--json", *SMALL, "--camera-pose",
-                 str(d / "pose.npy"), "--object", "1"]) == 0  # fmt: skip
+                 str(d / "pose.npy"), "--object", "1", "--figure", str(fig)]) == 0  # fmt: skip
     one = json.loads(capsys.readouterr().out)
-    assert [o["object"] for o in one["objects"]] == [1]
+    assert [o["object"] for o in one["objects"]] == [1] and fig.stat().st_size > 10_000
     # complete writes one file per object, with its table; grasp then uses that table
     out = d / "completed"
     assert main(["complete", str(d / "scene.npy"), "--out-dir", str(out), "--num-samples",
