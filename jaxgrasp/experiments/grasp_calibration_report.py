@@ -11,9 +11,10 @@ executed once), per scorer, for each ranking score (higher = expected to hold):
                      (leave one object out), its predicted probability
 
   AUC        ROC AUC for success over all executed grasps of the objects (pooled), with a
-             95% interval from resampling placements within each object; and the mean AUC
-             within a placement (placements whose grasps both hold and fail), which is what
-             a re-ranking can use
+             95% interval from resampling placements within each object; the mean of the
+             objects' own AUCs (the pooled one mixes in how the objects differ: their base
+             rates and score scales); and the mean AUC within a placement (placements whose
+             grasps both hold and fail), which is what a re-ranking can use
   P@1, P@5   per placement, the first 1 / 5 executed candidates by the score (missing ones
              count as failures, as in Table I), mean over placements and objects; the
              difference from ranking by S with a paired bootstrap interval
@@ -184,6 +185,8 @@ def summarise(done: dict[str, dict], scorers) -> dict:
             per_object[name] = {n: auc(score[(t["object"] == n) & ok],
                                        succ[(t["object"] == n) & ok])
                                 for n in done}  # fmt: skip
+            vals = [v for v in per_object[name].values() if v == v]
+            rows[name]["auc_objects"] = float(np.mean(vals)) if vals else float("nan")
         invalid = sum(int((d[f"{s}/outcome"] == INVALID).sum()) for d in done.values())
         out[s] = {"grasps": int(len(succ)), "success_rate": float(succ.mean()) if len(succ)
                   else float("nan"), "invalid": invalid, "placements": len(groups),
@@ -201,13 +204,14 @@ def markdown(summary: dict, header: str) -> str:
     for s, d in summary.items():
         lines += [f"### {s}: {d['grasps']} executed grasps over {d['placements']} placements, "
                   f"success {100 * d['success_rate']:.1f}%, {d['invalid']} unstable left out",
-                  "", "| ranking by | AUC pooled [95% CI] | AUC within a placement | P@1 | "
-                  "P@5 | P@5 - P@5 by S [95% CI] | P@1 - P@1 by S [95% CI] |",
-                  "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+                  "", "| ranking by | AUC pooled [95% CI] | AUC mean of objects | AUC within a "
+                  "placement | P@1 | P@5 | P@5 - P@5 by S [95% CI] | P@1 - P@1 by S [95% CI] |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
         for name, r in d["rows"].items():
             diff = lambda v: f"{100 * v[0]:+.1f} [{100 * v[1]:+.1f}, {100 * v[2]:+.1f}]"
             lines.append(f"| {name} | {_f(r['auc'])} [{_f(r['auc_ci'][0])}, "
-                         f"{_f(r['auc_ci'][1])}] | {_f(r['auc_within'])} | "
+                         f"{_f(r['auc_ci'][1])}] | {_f(r['auc_objects'])} | "
+                         f"{_f(r['auc_within'])} | "
                          f"{100 * r['p1']:.1f} | {100 * r['p5']:.1f} | {diff(r['p5_vs_S'])} | "
                          f"{diff(r['p1_vs_S'])} |")  # fmt: skip
         names = list(next(iter(d["per_object"].values())))
@@ -224,13 +228,13 @@ def markdown(summary: dict, header: str) -> str:
 
 
 def write_csv(path: Path, summary: dict) -> None:
-    rows = [["scorer", "ranking", "auc", "auc_lo", "auc_hi", "auc_within", "p1", "p5",
-             "p5_minus_S", "p5_minus_S_lo", "p5_minus_S_hi"]]  # fmt: skip
+    rows = [["scorer", "ranking", "auc", "auc_lo", "auc_hi", "auc_objects", "auc_within",
+             "p1", "p5", "p5_minus_S", "p5_minus_S_lo", "p5_minus_S_hi"]]  # fmt: skip
     for s, d in summary.items():
         for name, r in d["rows"].items():
             rows.append([s, name, round(r["auc"], 4), *np.round(r["auc_ci"], 4),
-                         round(r["auc_within"], 4), round(r["p1"], 4), round(r["p5"], 4),
-                         *np.round(r["p5_vs_S"], 4)])  # fmt: skip
+                         round(r["auc_objects"], 4), round(r["auc_within"], 4),
+                         round(r["p1"], 4), round(r["p5"], 4), *np.round(r["p5_vs_S"], 4)])
     with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         csv.writer(f).writerows(rows)
 
