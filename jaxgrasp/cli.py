@@ -123,9 +123,13 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+# The default scorer: of those that need no download, the one that does best on Table I
+# (PointNetGPD with the shipped weights; gpd needs GPD's convolutions, antipodal is not in it).
+DEFAULT_SCORER = "pointnet"
 SCORER_HELP = (
-    "grasp scorer (jaxgrasp.grasp.scorers): antipodal (no weights, the default), gpd or "
-    "pointnet (the shipped weights unless --scorer-weights)"
+    "grasp scorer (jaxgrasp.grasp.scorers): pointnet (the default, shipped weights), gpd "
+    "(shipped dense layers on GPD's convolutions, $JAXGRASP_GPD_ROOT) or antipodal (no "
+    "weights); --scorer-weights for others"
 )
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="auto", choices=("auto", "yes", "no"),
@@ -160,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="jaxgrasp_demo", help="folder for figures and results")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
-    demo.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
+    demo.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
     demo.set_defaults(func=_cmd_demo)
 
     comp = sub.add_parser("complete", help="complete partial clouds with MC dropout uncertainty")
@@ -187,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--uncertainty", action=argparse.BooleanOptionalAction, default=None,
                     help="rescore by the std (Algorithm 1); default: whenever the input has a "
                     "std (a completion file, --complete, a scene)")  # fmt: skip
-    gr.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
+    gr.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
     gr.add_argument("--num", type=int, default=15, help="grasps kept and rescored (paper: 15)")
     gr.add_argument("--top", type=int, default=5, help="grasps shown in the table")
     gr.add_argument("--w-u", type=float, default=None, help="W_u (default: 1e5 gpd, 0.1 else)")
@@ -217,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--object", default="box", help="built-in, procedural or YCB object name")
     sim.add_argument("--trials", type=int, default=1, help="trials (random placements)")
     sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
+    sim.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
     sim.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     sim.add_argument(
         "--impl",
@@ -241,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "this object and its MC completion")  # fmt: skip
     view.add_argument("--grasps", default=None, help="grasp JSON (jaxgrasp grasp --json) of "
                       "RESULT; default: candidates found on RESULT by --scorer")  # fmt: skip
-    view.add_argument("--scorer", default="antipodal", help=SCORER_HELP)
+    view.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
     view.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     view.add_argument("--candidates", type=int, default=50,
                       help="candidate grasps re-ranked live by the W_u slider")  # fmt: skip

@@ -112,8 +112,9 @@ def complete_command(args: argparse.Namespace) -> int:
 
 
 def _detect_config(args):
-    from jaxgrasp.grasp.candidates import CandidateConfig
-    from jaxgrasp.grasp.detect import DetectConfig
+    import dataclasses
+
+    from jaxgrasp.grasp.detect import DETECTION_CANDIDATES, DetectConfig
 
     if args.top < 1:
         raise InputError(f"--top must be at least 1, got {args.top}")
@@ -121,7 +122,9 @@ def _detect_config(args):
         raise InputError(f"--candidate-samples must be at least 1, got {args.candidate_samples}")
     return DetectConfig(scorer=args.scorer, num=args.num, w_u=args.w_u,
                         uncertainty=args.uncertainty is not False, reduction=args.reduction,
-                        candidates=CandidateConfig(num_samples=args.candidate_samples),
+                        # GPD's detector: the antipodal test labels, it does not filter
+                        candidates=dataclasses.replace(DETECTION_CANDIDATES,
+                                                       num_samples=args.candidate_samples),
                         support_plane=args.support_plane)  # fmt: skip
 
 

@@ -176,7 +176,8 @@ def files(box, tmp_path_factory):
     np.save(d / "cloud.npy", pts)
     extra = dict(partial=pts[:512], norm_center=np.zeros(3, np.float32), norm_scale=np.float32(1))
     np.savez(d / "completion.npz", points=pts, std=std, is_input=std == 0, **extra)
-    np.save(d / "cube.npy", box_points((0.12, 0.12, 0.12)))
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.08)  # 16 cm across, sparse
+    np.save(d / "ball.npy", trimesh.sample.sample_surface(ball, 300, seed=0)[0].astype(np.float32))
     return d
 
 
@@ -208,18 +209,20 @@ def test_cli_completion_file_with_uncertainty(files, capsys):
 
 
 def test_cli_zero_candidates_says_why(files, capsys):
-    """A 12 cm cube is wider than the 85 mm hand opens: exit 3, no grasp, the filters why and
-    what to try."""
+    """A sparse 16 cm ball: every hand PointNetGPD would score holds too few points in its
+    closing region. Exit 3, no grasp, the filters and what to try."""
     from jaxgrasp.cli_grasp import EXIT_NO_GRASP
 
-    rc = main(["grasp", str(files / "cube.npy"), "--json", *SMALL])
+    rc = main(["grasp", str(files / "ball.npy"), "--json", *SMALL])
     assert rc == EXIT_NO_GRASP == 3
     captured = capsys.readouterr()
     doc = json.loads(captured.out)
-    assert doc["grasps"] == [] and doc["filters"]["aperture"] > 0
-    assert sum(doc["filters"].values()) == CFG.num_samples * CFG.num_orientations
-    assert "no grasp found" in captured.err and "most were removed by aperture" in captured.err
-    assert "wider than the gripper opens" in captured.err
+    assert doc["grasps"] == [] and doc["filters"]["pointnet_points"] > 0
+    total = CFG.num_samples * CFG.num_orientations
+    assert sum(v for k, v in doc["filters"].items() if k != "pointnet_points") < total
+    assert "no grasp found" in captured.err
+    assert "most were removed by pointnet_points" in captured.err
+    assert "--complete" in captured.err  # what to try
 
 
 def test_perceive_completes_then_detects(box, files, tiny_checkpoint, capsys):
@@ -229,14 +232,16 @@ def test_perceive_completes_then_detects(box, files, tiny_checkpoint, capsys):
     partial = files / "partial.npy"
     np.save(partial, pts[pts[:, 1] < 0][:600])  # the half facing a camera at -y
     model, _, _ = load_checkpoint(tiny_checkpoint)
-    config = PerceiveConfig(num_samples=3, detect=DetectConfig(uncertainty=True, candidates=CFG))
+    cli_candidates = dataclasses.replace(D.DETECTION_CANDIDATES, num_samples=CFG.num_samples)
+    config = PerceiveConfig(num_samples=3, detect=DetectConfig(candidates=cli_candidates))
     seen = perceive(np.load(partial), model, 0, config)
     n_in, n = get_config("tiny").num_input, get_config("tiny").num_dense
     assert seen.points.shape == (n, 3) and seen.std.shape == (n,)
     assert np.all(seen.std[-n_in:] == 0) and np.all(seen.std[:-n_in] > 0)  # inputs are known
     assert seen.grasps.w_u == pytest.approx(0.1) and set(seen.seconds) == {"completion", "grasps"}
     rc = main(["grasp", str(partial), "--complete", "--checkpoint", str(tiny_checkpoint),
-               "--num-samples", "3", "--uncertainty", "--json", *SMALL])  # fmt: skip
+               "--num-samples", "3", "--uncertainty", "--json", "--scorer", "antipodal",
+               *SMALL])  # fmt: skip
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc == to_json(seen.grasps)

@@ -143,7 +143,8 @@ def test_exploding_and_nan_states_are_invalid(box, box_settled, tmp_path, monkey
 def test_same_seed_gives_the_same_outcome(box, capsys):
     """run_trials twice with one seed (once through `jaxgrasp sim --json`): same trial."""
     a = trial_loop.run_trials("box", 1, seed=3, completion=False)
-    argv = ["sim", "--object", "box", "--trials", "1", "--seed", "3", "--no-completion", "--json"]
+    argv = ["sim", "--object", "box", "--trials", "1", "--seed", "3", "--no-completion", "--json",
+            "--scorer", "antipodal"]
     assert main(argv) == 0
     doc = json.loads(capsys.readouterr().out)
     grasps = doc["trials"][0]["grasps"]
