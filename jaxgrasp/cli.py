@@ -56,6 +56,15 @@ def _cmd_data_make(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_data_download_gpd(args: argparse.Namespace) -> int:
+    from jaxgrasp.data.download import download_gpd
+
+    kwargs = {"base_url": args.base_url} if args.base_url else {}
+    root = download_gpd(args.dir, **kwargs)
+    print(f"GPD's LeNet parameters in {root}; use them with: export JAXGRASP_GPD_ROOT={root}")
+    return 0
+
+
 def _cmd_data_download(args: argparse.Namespace) -> int:
     from jaxgrasp.data.download import download_ycb
 
@@ -123,6 +132,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+GPD_ROOT_HELP = "GPD's folder for --scorer gpd (default $JAXGRASP_GPD_ROOT; data download-gpd)"
 # The default scorer: of those that need no download, the one that does best on Table I
 # (PointNetGPD with the shipped weights; gpd needs GPD's convolutions, antipodal is not in it).
 DEFAULT_SCORER = "pointnet"
@@ -165,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
     demo.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
+    demo.add_argument("--gpd-root", default=None, metavar="DIR", help=GPD_ROOT_HELP)
     demo.set_defaults(func=_cmd_demo)
 
     comp = sub.add_parser("complete", help="complete partial clouds with MC dropout uncertainty")
@@ -192,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rescore by the std (Algorithm 1); default: whenever the input has a "
                     "std (a completion file, --complete, a scene)")  # fmt: skip
     gr.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
+    gr.add_argument("--gpd-root", default=None, metavar="DIR", help=GPD_ROOT_HELP)
     gr.add_argument("--num", type=int, default=15, help="grasps kept and rescored (paper: 15)")
     gr.add_argument("--top", type=int, default=5, help="grasps shown in the table")
     gr.add_argument("--w-u", type=float, default=None, help="W_u (default: 1e5 gpd, 0.1 else)")
@@ -222,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--trials", type=int, default=1, help="trials (random placements)")
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
+    sim.add_argument("--gpd-root", default=None, metavar="DIR", help=GPD_ROOT_HELP)
     sim.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     sim.add_argument(
         "--impl",
@@ -246,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--grasps", default=None, help="grasp JSON (jaxgrasp grasp --json) of "
                       "RESULT; default: candidates found on RESULT by --scorer")  # fmt: skip
     view.add_argument("--scorer", default=DEFAULT_SCORER, help=SCORER_HELP)
+    view.add_argument("--gpd-root", default=None, metavar="DIR", help=GPD_ROOT_HELP)
     view.add_argument("--scorer-weights", default=None, help="trained gpd/pointnet weights .npz")
     view.add_argument("--candidates", type=int, default=50,
                       help="candidate grasps re-ranked live by the W_u slider")  # fmt: skip
@@ -290,11 +304,18 @@ def build_parser() -> argparse.ArgumentParser:
     dl.add_argument("--objects", default="", help="comma-separated YCB ids (default: all 79)")
     dl.add_argument("--base-url", default="", help="mirror of the YCB data server")
     dl.set_defaults(func=_cmd_data_download)
+
+    dg = dsub.add_parser("download-gpd", help="download GPD's trained LeNet (for --scorer gpd)")
+    dg.add_argument("dir", help="destination folder (then set JAXGRASP_GPD_ROOT to it)")
+    dg.add_argument("--base-url", default="", help="mirror of GPD's repository (raw files)")
+    dg.set_defaults(func=_cmd_data_download_gpd)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "gpd_root", None):  # --scorer gpd reads GPD's convolutions from there
+        os.environ["JAXGRASP_GPD_ROOT"] = args.gpd_root
     enable_compile_cache()
     try:
         return args.func(args)

@@ -215,3 +215,37 @@ def test_decomposition_parts_written_as_groups(server, tmp_path, monkeypatch):
     for part, half in zip(parts, halves, strict=True):
         np.testing.assert_allclose(part.bounds, half.bounds, atol=1e-6)
     assert "o convex_1" in (out / BOX / "collision_vhacd.obj").read_text()
+
+
+def test_download_gpd_from_a_mirror_of_gpds_repository(gpd_root, tmp_path, monkeypatch):
+    """`jaxgrasp data download-gpd` fetches GPD's parameter files (checked by size) into a
+    folder the gpd scorer reads; a second call fetches nothing; a file of the wrong size is
+    an error that leaves nothing behind."""
+    import shutil
+
+    from jaxgrasp.cli import main
+    from jaxgrasp.grasp.gpd_net import read_gpd_params
+
+    mirror = tmp_path / "mirror"
+    params = mirror / download.GPD_PARAMS_DIR
+    params.mkdir(parents=True)
+    for f in (gpd_root / "params").glob("*.bin"):
+        shutil.copy(f, params / f.name)
+    (mirror / "LICENSE.md").write_text("BSD-2-Clause\n")
+    out = tmp_path / "gpd"
+    assert main(["data", "download-gpd", str(out), "--base-url", mirror.as_uri()]) == 0
+    ours, theirs = read_gpd_params(out), read_gpd_params(gpd_root)
+    assert set(ours) == set(theirs) and all(np.array_equal(ours[k], theirs[k]) for k in ours)
+    assert (out / "LICENSE-GPD").read_text() == "BSD-2-Clause\n"
+    fetched = []
+    monkeypatch.setattr(download, "_fetch", lambda url, *a, **k: fetched.append(url))
+    download.download_gpd(out, mirror.as_uri())
+    bins = [u.rsplit("/", 1)[1] for u in fetched if u.endswith(".bin")]
+    assert bins == ["ip1_weights.bin"]  # the rest are there already; the mirror lacks ip1
+    monkeypatch.undo()
+    (params / "conv1_biases.bin").write_bytes(b"\0" * 8)
+    (out / "params" / "conv1_biases.bin").unlink()
+    with pytest.raises(InputError, match="conv1_biases.bin: 8 bytes"):
+        download.download_gpd(out, mirror.as_uri())
+    assert not (out / "params" / "conv1_biases.bin").exists()
+    assert not list((out / "params").glob(".*"))

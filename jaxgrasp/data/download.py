@@ -317,3 +317,54 @@ def download_ycb(
     if not (out / ycb.MANIFEST_NAME).exists():
         _write_manifest(out, entries, base_url)
     return out
+
+
+# GPD's trained LeNet (A. ten Pas et al. 2017, github.com/atenpas/gpd, BSD-2-Clause) at the
+# commit the project's reference runs used: models/lenet/15channels/params/*.bin and LICENSE.md.
+GPD_COMMIT = "6327f20eabfcba41a05fdd2e2ba408153dc2e958"
+GPD_BASE_URL = f"https://raw.githubusercontent.com/atenpas/gpd/{GPD_COMMIT}/"
+GPD_PARAMS_DIR = "models/lenet/15channels/params"
+# ip1's weights (14.4 MB) are not needed by the shipped scorer, which trains its own dense
+# layers on GPD's convolutions: a mirror without them still gives a usable folder.
+GPD_OPTIONAL = ("ip1_weights.bin",)
+
+
+def download_gpd(out_dir: str | os.PathLike, base_url: str = GPD_BASE_URL,
+                 progress: bool = True) -> Path:  # fmt: skip
+    """Download GPD's trained LeNet parameters into `out_dir`/params/ (and its licence), the
+    folder that JAXGRASP_GPD_ROOT names for `--scorer gpd`; return the folder.
+
+    Each file is checked against its expected size (`gpd_net.GPD_PARAM_SHAPES`) and written
+    atomically; files already there with the right size are kept. InputError naming the URL
+    for a network error or a file of the wrong size (ip1_weights.bin may be missing: the
+    shipped gpd scorer does not use it).
+    """
+    from jaxgrasp.grasp.gpd_net import GPD_PARAM_FILES, GPD_PARAM_SHAPES
+
+    out = Path(out_dir).expanduser()
+    if out.exists() and not out.is_dir():
+        raise InputError(f"download folder {out} exists and is not a folder")
+    (out / "params").mkdir(parents=True, exist_ok=True)
+    base = base_url.rstrip("/") + "/"
+    for key, name in GPD_PARAM_FILES.items():
+        dest = out / "params" / name
+        size = 4 * int(np.prod(GPD_PARAM_SHAPES[key]))
+        if dest.is_file() and dest.stat().st_size == size:
+            continue
+        url = f"{base}{GPD_PARAMS_DIR}/{name}"
+        try:
+            with atomic_path(dest) as tmp:  # an error inside leaves nothing behind
+                _fetch(url, tmp, name, progress)
+                if tmp.stat().st_size != size:
+                    raise InputError(f"{url}: {tmp.stat().st_size} bytes, expected {size} "
+                                     f"(float32 {GPD_PARAM_SHAPES[key]})")  # fmt: skip
+        except InputError:
+            if name not in GPD_OPTIONAL:
+                raise
+    try:
+        with atomic_path(out / "LICENSE-GPD") as tmp:
+            _fetch(f"{base}LICENSE.md", tmp, "LICENSE.md", progress)
+    except InputError:
+        with atomic_path(out / "LICENSE-GPD") as tmp:
+            tmp.write_text(f"GPD, BSD-2-Clause: {GPD_BASE_URL}LICENSE.md\n")
+    return out

@@ -43,7 +43,7 @@ GPD_PARAM_SHAPES = {
     "ip2_w": (HIDDEN, 2),
     "ip2_b": (2,),
 }
-_BIN_NAMES = {
+GPD_PARAM_FILES = {
     "conv1_w": "conv1_weights.bin",
     "conv1_b": "conv1_biases.bin",
     "conv2_w": "conv2_weights.bin",
@@ -105,10 +105,14 @@ def resolve_gpd_root(gpd_root: str | os.PathLike | None = None) -> Path:
     if gpd_root is None:
         gpd_root = os.environ.get(GPD_ROOT_ENV)
         if not gpd_root:
-            raise InputError(f"GPD weights: pass a folder or set {GPD_ROOT_ENV}")
+            raise InputError(
+                f"GPD's trained convolutions are not here: set {GPD_ROOT_ENV} (or pass "
+                "--gpd-root DIR) to GPD's folder; `jaxgrasp data download-gpd DIR` fetches it"
+            )
     root = Path(gpd_root)
     if not root.is_dir():
-        raise InputError(f"GPD weights: {root} is not a folder")
+        raise InputError(f"GPD weights: {root} is not a folder (`jaxgrasp data download-gpd "
+                         f"{root}` fetches GPD's trained network into it)")  # fmt: skip
     return root
 
 
@@ -124,7 +128,7 @@ def read_gpd_params(gpd_root: str | os.PathLike | None = None) -> dict[str, np.n
         params = _read_npz(npz, GPD_PARAM_SHAPES, required=set(GPD_PARAM_SHAPES) - {"ip1_w"})
     else:
         params = {}
-        for key, name in _BIN_NAMES.items():
+        for key, name in GPD_PARAM_FILES.items():
             f = root / "params" / name
             if f.is_file():
                 params[key] = _checked(
