@@ -84,6 +84,8 @@ def main(argv=None) -> int:
               f"{config.seed}, top {config.top_n} per scorer, T = {config.num_mc}, impl "
               f"{config.impl}; report of {datetime.date.today().isoformat()}.")  # fmt: skip
     md = R.markdown(summary, header)
+    if views := R.view_table(done):
+        md += "\nThe completion per view (predicted points; mean over views):\n\n" + views
     with atomic_path(a.out / "calibration.md") as tmp:
         tmp.write_text(md)
     R.write_csv(a.out / "calibration.csv", summary)

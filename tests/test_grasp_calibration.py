@@ -80,6 +80,12 @@ def test_one_placement_of_the_box_end_to_end(tiny_checkpoint, menagerie_root, tm
     for v in GC.VARIANTS:  # every U is >= 0 and 0 for padding
         assert np.all(d[k + f"u/{v}"] >= 0) and np.all(d[k + f"u/{v}"][0][~valid] == 0)
     assert np.all(d[k + "n_pred"] <= d[k + "n_box"])
+    for r in GC.TRUTH:  # the true errors: >= 0 where a grasp is, NaN for padding
+        e = d[k + f"e/{r}"][0]
+        assert np.all(e[valid] >= 0) and np.all(np.isnan(e[~valid]))
+    assert d["seen_error"][0] < 0.004 and d["cd_l1"][0] > d["seen_error"][0]
+    for e in GC.ESTIMATORS:
+        assert -1 <= d[f"spearman/{e}"][0] <= 1
     again = GC.run_object("box", config, None, {}, tmp_path)  # stored: nothing runs again
     np.testing.assert_array_equal(again[k + "outcome"], d[k + "outcome"])
 
@@ -99,3 +105,23 @@ def test_fitted_w_u_is_the_models_exchange_rate():
     fit = R.fit_w_u({"x": d}, "gpd")
     assert fit["w_u"] == pytest.approx(1.5, rel=0.2) and fit["grasps"] == placements * n
     assert R.fit_w_u({"x": d}, "gpd", "surface/sum")["w_u"] == 0.0
+
+
+def test_truth_errors_measure_the_completion_inside_the_closing_region():
+    """A flat true surface; the completion moves the part of it around one grasp's box by
+    3 mm and drops a strip there: the errors are 3 mm inside that box, 0 in another box."""
+    g = np.linspace(-0.05, 0.05, 41)
+    truth = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    truth = np.concatenate([truth, np.zeros((len(truth), 1))], axis=1)
+    corners = np.array([[x, y, z] for x in (-0.01, 0.01) for y in (-0.01, 0.01)
+                        for z in (-0.01, 0.01)])  # fmt: skip
+    boxes = np.stack([corners + [0.03, 0.0, 0.0], corners - [0.03, 0.0, 0.0]])
+    left = np.abs(truth[:, 0] - 0.03) <= 0.01
+    points = truth.copy()
+    points[(truth[:, 0] > 0.005) & (np.abs(truth[:, 1]) <= 0.02), 2] += 0.003
+    strip = left & (np.abs(truth[:, 1]) < 0.004)
+    points = points[~strip]
+    e = GC.truth_errors(boxes, points, truth)
+    assert e["e/mean"][0] == pytest.approx(0.003, abs=2e-4) and e["e/mean"][1] < 1e-9
+    assert e["e/max"][0] == pytest.approx(0.003, abs=1e-6) and e["e/sum"][1] < 1e-9
+    assert e["e/missed"][0] > 0 and e["e/missed"][1] == 0

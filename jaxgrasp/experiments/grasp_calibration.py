@@ -10,8 +10,12 @@ executed (`sim.trials.execute_grasps`, MuJoCo's C engine or MJX). Per candidate 
 holds S, the robust score, every uncertainty variant U (the std estimators of
 `ESTIMATORS` x the reductions of `grasp.rescore.REDUCTIONS`), the width, the points in the
 closing region and how many of them were predicted (not seen), feasibility, and the outcome
-and its cause. `grasp_calibration_report` turns the records into AUCs, precisions and the
-decile figure.
+and its cause. Beside the estimates, the truth: the settled object's own surface gives each
+grasp's true completion error in its closing region (`TRUTH`: the distance of the completed
+points there to the true surface, summed, averaged and at most, and the true surface there
+that the completion misses), the ceiling of what any estimator of that error could tell;
+and each view's CD-L1 and Spearman(std, error) per estimator. `grasp_calibration_report`
+turns the records into AUCs, precisions and the decile figure.
 
 Files in the output folder, per object: calib_<obj>.npz (its trials' records; resumable:
 calib_<obj>.part.npz keeps the finished trials while it runs). A rerun of the same config
@@ -26,9 +30,11 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from scipy.spatial import cKDTree
 
 from jaxgrasp.atomic import write_npz
 from jaxgrasp.data.scene import TABLE_PLANE
+from jaxgrasp.data.views import complete_cloud as surface_samples
 from jaxgrasp.data.ycb import PAPER_OBJECTS
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.contact_box import crop_masks
@@ -36,6 +42,7 @@ from jaxgrasp.grasp.detect import DetectConfig
 from jaxgrasp.grasp.rescore import REDUCTIONS, rescore_arrays
 from jaxgrasp.grasp.scorers import get_scorer
 from jaxgrasp.models.inference import surface_std
+from jaxgrasp.models.metrics import spearman_std_error
 from jaxgrasp.perception import PerceiveConfig, complete_cloud, perceive
 from jaxgrasp.sim.config import check_impl
 from jaxgrasp.sim.outcomes import CAUSES
@@ -44,10 +51,16 @@ from jaxgrasp.sim.scene import scene_for
 from jaxgrasp.sim.trial_loop import TrialStore, perceive_trials, stack_records
 from jaxgrasp.sim.trials import execute_grasps, feasible_grasps
 
-# The per-point std estimators compared: the paper's point std and the surface std
-# (`models.complete`'s std_kinds).
-ESTIMATORS = ("point", "surface")
+# The per-point std estimators compared (`models.complete`'s std_kinds): the paper's point
+# std, the surface std and the test-time augmented surface std, all from one completion call.
+ESTIMATORS = ("point", "surface", "tta")
 VARIANTS = tuple(f"{e}/{r}" for e in ESTIMATORS for r in REDUCTIONS)
+# The true completion error in a grasp's closing region: over the completed points there,
+# the sum, mean and largest distance to the true surface (m); "missed": the true surface
+# samples there farther than MISSED_M from every completed point (a count).
+TRUTH = ("sum", "mean", "max", "missed")
+MISSED_M = 0.005
+TRUTH_SAMPLES = 8192
 # Outcome codes of a candidate: an index into OUTCOMES.
 OUTCOMES = ("success", *CAUSES, "not_executed")
 NOT_EXECUTED = OUTCOMES.index("not_executed")
@@ -79,7 +92,7 @@ class CalibrationConfig:
     @property
     def tag(self) -> str:
         """What the stored records depend on."""
-        return (f"calib v1 placements={self.placements} seed={self.seed} top_n={self.top_n} "
+        return (f"calib v2 placements={self.placements} seed={self.seed} top_n={self.top_n} "
                 f"scorers={','.join(self.scorers)} num_mc={self.num_mc}")  # fmt: skip
 
 
@@ -93,7 +106,9 @@ def _fields(config: CalibrationConfig) -> dict:
            "robust": ((n,), -np.inf), "valid": ((n,), False), "n_box": ((n,), 0),
            "n_pred": ((n,), 0)}  # fmt: skip
     per |= {f"u/{v}": ((n,), 0.0) for v in VARIANTS}
-    return {f"{s}/{k}": v for s in config.scorers for k, v in per.items()}
+    per |= {f"e/{r}": ((n,), np.nan) for r in TRUTH}
+    view = {"cd_l1": ((), np.nan), "seen_error": ((), np.nan)} | {f"spearman/{e}": ((), np.nan) for e in ESTIMATORS}
+    return view | {f"{s}/{k}": v for s in config.scorers for k, v in per.items()}
 
 
 def uncertainties(res, points, std_by_estimator: dict) -> dict:
@@ -111,21 +126,50 @@ def uncertainties(res, points, std_by_estimator: dict) -> dict:
     return out
 
 
+def std_estimates(mc) -> dict:
+    """{estimator: (N,) std} of one completion made with std_kind "tta" and its samples
+    kept: the point std and the surface std from its T passes, the TTA std as returned."""
+    points, samples = np.asarray(mc.points), np.asarray(mc.samples)
+    seen = np.asarray(mc.is_input)
+    point = np.sqrt(np.mean(np.sum(np.square(samples - points), axis=-1), axis=0))
+    surface = np.asarray(surface_std(mc.points, mc.samples))
+    return {"point": np.where(seen, 0.0, point), "surface": np.where(seen, 0.0, surface),
+            "tta": np.asarray(mc.std)}  # fmt: skip
+
+
+def truth_errors(contact_points, points, truth) -> dict:
+    """{f"e/{r}": (K,)} of K grasps (contact boxes (K, 8, 3)) on the completed cloud `points`
+    (N, 3) against the true surface samples `truth` (M, 3), all in the world frame (`TRUTH`)."""
+    err = cKDTree(truth).query(points)[0]
+    gap = cKDTree(points).query(truth)[0]
+    box = np.asarray(crop_masks(contact_points, points))
+    n = np.maximum(box.sum(1), 1)
+    true_box = np.asarray(crop_masks(contact_points, truth))
+    return {"e/sum": box @ err, "e/mean": (box @ err) / n,
+            "e/max": np.where(box, err, 0.0).max(1, initial=0.0),
+            "e/missed": (true_box & (gap > MISSED_M)).sum(1).astype(np.float64)}  # fmt: skip
+
+
 def perceive_candidates(cloud, T_cam, model, config: CalibrationConfig, seed: int,
-                        weights: dict) -> dict:  # fmt: skip
+                        weights: dict, truth=None) -> dict:  # fmt: skip
     """One view's record: each scorer's top_n candidates on the MC mean cloud and their S,
-    robust score, U variants, widths, closing-region counts ({f"{scorer}/{field}"})."""
+    robust score, U variants, widths, closing-region counts ({f"{scorer}/{field}"}); with
+    `truth` (M, 3), the object's true surface in the world frame, the true errors too."""
     out = {}
     if len(cloud) < MIN_VIEW_POINTS:
         return out
     key = jax.random.key(seed)
-    cfg = PerceiveConfig(num_samples=config.num_mc, keep_samples=True)
+    cfg = PerceiveConfig(num_samples=config.num_mc, keep_samples=True, std_kind="tta")
     mc = complete_cloud(cloud, model, key, cfg)
     points = np.asarray(mc.points)
-    stds = {"point": np.asarray(mc.std),
-            "surface": np.where(np.asarray(mc.is_input), 0.0,
-                                np.asarray(surface_std(mc.points, mc.samples)))}  # fmt: skip
+    stds = std_estimates(mc)
     seen = np.asarray(mc.is_input)
+    if truth is not None:
+        err = cKDTree(truth).query(points)[0]
+        out["cd_l1"] = np.float64(0.5 * (err.mean() + cKDTree(points).query(truth)[0].mean()))
+        out["seen_error"] = np.float64(err[seen].mean())  # the sensor's noise, a frame check
+        for e, std in stds.items():
+            out[f"spearman/{e}"] = np.float64(spearman_std_error(std[~seen], err[~seen]))
     n = config.top_n
     for scorer in config.scorers:
         detect = DetectConfig(scorer=scorer, num=n, w_u=0.0, support_plane=TABLE_PLANE)
@@ -146,6 +190,9 @@ def perceive_candidates(cloud, T_cam, model, config: CalibrationConfig, seed: in
         rec[p + "n_box"][:k], rec[p + "n_pred"][:k] = masks.sum(1), (masks & ~seen).sum(1)
         for v, u in uncertainties(res, points, stds).items():
             rec[p + f"u/{v}"][:k] = u
+        if truth is not None and k:
+            for f, e in truth_errors(np.asarray(res.contact_points), points, truth).items():
+                rec[p + f][:k] = e
         out.update(rec)
     return out
 
@@ -195,10 +242,14 @@ def run_object(name: str, config: CalibrationConfig, model, weights: dict, out: 
         return done
     scene = scene_for(name)
     part = out / f"calib_{name}.part.npz"
-    step = lambda cloud, T_cam, seed: perceive_candidates(cloud, T_cam, model, config, seed,
-                                                          weights)  # fmt: skip
+    surface = surface_samples(scene.obj.mesh, TRUTH_SAMPLES)
+
+    def step(cloud, T_cam, seed, pose):
+        truth = surface @ pose[:3, :3].T + pose[:3, 3]
+        return perceive_candidates(cloud, T_cam, model, config, seed, weights, truth)
+
     seen = perceive_trials(scene, config.placements, config.seed, step, config.impl,
-                           TrialStore(part, config.tag), stop_after)  # fmt: skip
+                           TrialStore(part, config.tag), stop_after, with_pose=True)  # fmt: skip
     data = {"obj7": seen.obj7, "settle_invalid": seen.settle_invalid, "n_points": seen.n_points}
     data |= stack_records(seen.records, _fields(config))
     data |= execute_candidates(scene, data, config)

@@ -7,6 +7,9 @@ executed once), per scorer, for each ranking score (higher = expected to hold):
   -U <variant>       minus an uncertainty (estimator/reduction, `grasp_calibration.VARIANTS`)
   S' paper           S - W_u * U with the paper's W_u and the paper's U (point std, sum)
   robust             the robust score over the MC samples
+  -E <truth>         minus the true completion error in the closing region
+                     (`grasp_calibration.TRUTH`): no estimator can know it, so its AUC is the
+                     most that an uncertainty of the completion could reach
   logistic <variant> a logistic model of success on (S, U), fitted on the other objects
                      (leave one object out), its predicted probability
 
@@ -31,7 +34,13 @@ import numpy as np
 from scipy.stats import rankdata
 
 from jaxgrasp.atomic import atomic_path
-from jaxgrasp.experiments.grasp_calibration import NOT_EXECUTED, OUTCOMES, VARIANTS
+from jaxgrasp.experiments.grasp_calibration import (
+    ESTIMATORS,
+    NOT_EXECUTED,
+    OUTCOMES,
+    TRUTH,
+    VARIANTS,
+)
 from jaxgrasp.experiments.stats import BOOTSTRAP_DRAWS, paired_bootstrap
 from jaxgrasp.grasp.scorers import default_w_u
 
@@ -70,11 +79,17 @@ def logistic_fit(x: np.ndarray, y: np.ndarray, ridge: float = 1e-3, iters: int =
     return w
 
 
+def _present(done: dict[str, dict], scorer: str, names) -> list[str]:
+    return [k for k in names if all(f"{scorer}/{k}" in d for d in done.values())]
+
+
 def grasp_table(done: dict[str, dict], scorer: str) -> dict[str, np.ndarray]:
     """The executed, valid grasps of one scorer over all objects, as flat arrays: object,
-    trial, slot (rank by S), success, S, robust and every U variant ("u/<variant>")."""
+    trial, slot (rank by S), success, S, robust, every U variant ("u/<variant>") and the
+    true errors ("e/<truth>") the records hold."""
     cols = {k: [] for k in ("object", "trial", "slot", "success", "score", "robust")}
-    cols |= {f"u/{v}": [] for v in VARIANTS}
+    fields = _present(done, scorer, [*(f"u/{v}" for v in VARIANTS), *(f"e/{r}" for r in TRUTH)])
+    cols |= {k: [] for k in fields}
     for name, d in done.items():
         outcome = d[f"{scorer}/outcome"]
         ok = d[f"{scorer}/feasible"] & (outcome != NOT_EXECUTED) & (outcome != INVALID)
@@ -83,7 +98,7 @@ def grasp_table(done: dict[str, dict], scorer: str) -> dict[str, np.ndarray]:
         cols["trial"].append(b)
         cols["slot"].append(i)
         cols["success"].append(outcome[b, i] == 0)
-        for k in ("score", "robust", *(f"u/{v}" for v in VARIANTS)):
+        for k in ("score", "robust", *fields):
             cols[k].append(d[f"{scorer}/{k}"][b, i])
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
 
@@ -91,9 +106,10 @@ def grasp_table(done: dict[str, dict], scorer: str) -> dict[str, np.ndarray]:
 def ranking_scores(t: dict, scorer: str) -> dict[str, np.ndarray]:
     """{name: score per grasp} of every ranking compared (module docstring)."""
     out = {"S": t["score"]}
-    out |= {f"-U {v}": -t[f"u/{v}"] for v in VARIANTS}
+    out |= {f"-U {v}": -t[f"u/{v}"] for v in VARIANTS if f"u/{v}" in t}
     out["S' paper"] = t["score"] - default_w_u(scorer) * t[f"u/{PAPER_VARIANT}"]
     out["robust"] = t["robust"]
+    out |= {f"-E {r}": -t[f"e/{r}"] for r in TRUTH if f"e/{r}" in t}
     for v in LOGISTIC_VARIANTS:
         prob = np.full(len(t["score"]), np.nan)
         feats = np.stack([t["score"], t[f"u/{v}"]], axis=1)
@@ -168,6 +184,8 @@ def summarise(done: dict[str, dict], scorers) -> dict:
         rows, per_object = {}, {}
         for name, score in ranking_scores(t, s).items():
             ok = np.isfinite(score)
+            if not ok.any():  # a logistic model with no other object to fit on
+                continue
             sub = {k: v[ok] for k, v in t.items()}
             p1 = precision_at(score, succ, groups, 1)
             p5 = precision_at(score, succ, groups, 5)
@@ -215,8 +233,9 @@ def markdown(summary: dict, header: str) -> str:
                          f"{100 * r['p1']:.1f} | {100 * r['p5']:.1f} | {diff(r['p5_vs_S'])} | "
                          f"{diff(r['p1_vs_S'])} |")  # fmt: skip
         names = list(next(iter(d["per_object"].values())))
-        main = ["S", f"-U {PAPER_VARIANT}", "-U surface/sum", "-U point/pads", "S' paper",
-                "robust"]  # fmt: skip
+        main = [m for m in ("S", f"-U {PAPER_VARIANT}", "-U surface/sum", "-U tta/sum",
+                            "-U point/pads", "S' paper", "robust", "-E mean", "-E missed")
+                if m in d["per_object"]]  # fmt: skip
         lines += ["", f"AUC per object ({s}):", "",
                   "| ranking by | " + " | ".join(names) + " |",
                   "|---|" + "---:|" * len(names)]  # fmt: skip
@@ -224,6 +243,29 @@ def markdown(summary: dict, header: str) -> str:
             row = d["per_object"][name]
             lines.append(f"| {name} | " + " | ".join(_f(row[n], "{:.2f}") for n in names) + " |")
         lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def view_table(done: dict[str, dict]) -> str:
+    """Per object, over its views: the MC mean's CD-L1 and Spearman(std, error) of the
+    predicted points for each estimator (records with the truth only)."""
+    keys = ["cd_l1", *(f"spearman/{e}" for e in ESTIMATORS)]
+    have = {n: d for n, d in done.items() if all(k in d for k in keys)}
+    if not have:
+        return ""
+    lines = ["| object | views | CD-L1 (mm) | " + " | ".join(f"Spearman, {e}" for e in
+             ESTIMATORS) + " |", "|---|---:|---:|" + "---:|" * len(ESTIMATORS)]  # fmt: skip
+    cols = {k: [] for k in keys}
+    for n, d in have.items():
+        ok = np.isfinite(d["cd_l1"])
+        vals = [np.nanmean(d[k][ok]) if ok.any() else np.nan for k in keys]
+        for k, v in zip(keys, vals, strict=True):
+            cols[k].append(v)
+        lines.append(f"| {n} | {int(ok.sum())} | {_f(1e3 * vals[0], '{:.2f}')} | "
+                     + " | ".join(_f(v) for v in vals[1:]) + " |")  # fmt: skip
+    means = [np.nanmean(cols[k]) for k in keys]
+    lines.append(f"| mean of objects | | {_f(1e3 * means[0], '{:.2f}')} | "
+                 + " | ".join(_f(v) for v in means[1:]) + " |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -105,8 +105,12 @@ class PerceivedTrials:
 
 def perceive_trials(scene: Scene, trials: int, seed: int, perceive_step, impl: str = "c",
                     store: TrialStore | None = None,
-                    stop_after: int | None = None) -> PerceivedTrials:  # fmt: skip
+                    stop_after: int | None = None,
+                    with_pose: bool = False) -> PerceivedTrials:  # fmt: skip
     """Reset, view and perceive `trials` trials of `scene`'s object (module docstring).
+
+    with_pose: the step is called with a fourth argument, the settled object's world pose
+    (4, 4), for evaluations that grade a perception against the truth.
 
     With a store and `stop_after`, at most that many trials are perceived in this call; if
     some are left, PerceptionPaused is raised once they are saved, so that a fresh process
@@ -132,7 +136,9 @@ def perceive_trials(scene: Scene, trials: int, seed: int, perceive_step, impl: s
             raise PerceptionPaused(f"{scene.obj.name}: {i} of {trials} trials perceived")
         cloud, T_cam = partial_view(scene, poses[i], rngs[i])
         n_points.append(len(cloud))
-        records.append(dict(perceive_step(cloud, T_cam, int(rngs[i].integers(2**31)))))
+        args = (cloud, T_cam, int(rngs[i].integers(2**31)))
+        rec = perceive_step(*args, poses[i]) if with_pose else perceive_step(*args)
+        records.append(dict(rec))
         records[-1][DEVICE_FIELD] = np.array(jax.devices()[0].device_kind)
         if store is not None and i + 1 < trials:
             store.save(obj7, settle_bad, records, n_points)
