@@ -107,7 +107,8 @@ def _fields(config: CalibrationConfig) -> dict:
            "n_pred": ((n,), 0)}  # fmt: skip
     per |= {f"u/{v}": ((n,), 0.0) for v in VARIANTS}
     per |= {f"e/{r}": ((n,), np.nan) for r in TRUTH}
-    view = {"cd_l1": ((), np.nan), "seen_error": ((), np.nan)} | {f"spearman/{e}": ((), np.nan) for e in ESTIMATORS}
+    view = {"cd_l1": ((), np.nan), "seen_error": ((), np.nan)}
+    view |= {f"spearman/{e}": ((), np.nan) for e in ESTIMATORS}
     return view | {f"{s}/{k}": v for s in config.scorers for k, v in per.items()}
 
 
