@@ -187,8 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     comp.add_argument("--num-samples", type=int, default=60, help="MC dropout passes T")
     comp.add_argument("--save-samples", action="store_true", help="store every pass (fp16)")
     comp.add_argument("--checkpoint", default=None, help="default: the shipped completion_small")
-    comp.add_argument("--std", default="point",
-                      help="point: each point's spread over the passes (the paper's); surface: "
+    comp.add_argument("--std", default="paper",
+                      help="paper (or point): each point's spread over the passes; surface: "
                       "RMS distance of the mean point to each pass's cloud; tta: the surface "
                       "std over the passes and over the input seen at other yaws")  # fmt: skip
     comp.add_argument("--up", nargs="+", default=None, metavar="UP", help=UP_HELP)

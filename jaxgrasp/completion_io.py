@@ -16,7 +16,7 @@ from jaxgrasp.errors import InputError
 
 
 def completion_arrays(
-    result, seed: int, num_samples: int, checkpoint_info: dict, std_kind: str = "point",
+    result, seed: int, num_samples: int, checkpoint_info: dict, std_kind: str = "paper",
     support_plane=None,
 ) -> dict:
     """The arrays of a completion file from a CompletionResult (all in the caller's frame);
@@ -32,7 +32,7 @@ def completion_arrays(
         "norm_center": np.asarray(result.norm_center, np.float32),
         "norm_scale": np.asarray(result.norm_scale, np.float32),
         "norm_rotation": np.asarray(getattr(result, "norm_rotation", np.eye(3)), np.float32),
-        "std_kind": np.array(std_kind),
+        "std_kind": np.array({"paper": "point"}.get(std_kind, std_kind)),  # one name a kind
     }
     if result.samples is not None:
         out["samples"] = np.asarray(result.samples, np.float16)

@@ -42,15 +42,15 @@ class PerceiveConfig:
 
     detect: the grasp detection (`DetectConfig`: scorer, W_u, ...). num_samples: the MC
     dropout passes T (the paper: 60). dropout: False completes with one deterministic pass
-    (the 3DSGrasp baseline): the grasps then get no std. std_kind: "point" (the paper's
-    per-point std), "surface" or "tta" (`models.inference.STD_KINDS`). keep_samples: keep
-    the T passes, and give them to the detector for the robust score.
+    (the 3DSGrasp baseline): the grasps then get no std. std_kind: "paper" (= "point",
+    the paper's per-point std), "surface" or "tta" (`models.inference.STD_KINDS`).
+    keep_samples: keep the T passes, and give them to the detector for the robust score.
     """
 
     detect: DetectConfig = DetectConfig()
     num_samples: int = DEFAULT_NUM_SAMPLES
     dropout: bool = True
-    std_kind: str = "point"
+    std_kind: str = "paper"
     keep_samples: bool = False
 
     def __post_init__(self):
@@ -250,7 +250,7 @@ def object_completion(name: str, seed: int = 0, passes: int = DEFAULT_NUM_SAMPLE
 
 def complete_files(inputs, outputs, checkpoint=None, seed: int = 0,
                    num_samples: int = DEFAULT_NUM_SAMPLES, save_samples: bool = False,
-                   std_kind: str = "point", up=None, model=None) -> list[Path]:  # fmt: skip
+                   std_kind: str = "paper", up=None, model=None) -> list[Path]:  # fmt: skip
     """Complete each input cloud file into its output completion file (.npz), with one
     loaded model (`jaxgrasp complete`): num_samples MC passes (1: one deterministic pass),
     the samples kept when asked, std_kind, up as in `models.complete`; model: a loaded

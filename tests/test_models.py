@@ -178,6 +178,9 @@ def test_surface_std_matches_a_kd_tree_and_bounds_the_point_std(model, partial_c
     assert surf[~inp].mean() > 0.0
     with pytest.raises(InputError, match="std_kind"):
         complete(model, partial_cloud, 0, num_samples=2, std_kind="normal")
+    paper = complete(model, partial_cloud, jax.random.key(0), num_samples=T, std_kind="paper",
+                     return_samples=True)
+    np.testing.assert_array_equal(np.asarray(paper.std), np.asarray(mc.std))  # "paper" = "point"
 
 
 def test_tta_std_adds_other_yaws_and_keeps_the_plain_completion(model, partial_cloud, mc):

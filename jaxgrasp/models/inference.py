@@ -121,7 +121,9 @@ def prepare_partial(points, num_input: int, seed: int = 0) -> tuple[np.ndarray, 
 #   tta      the surface std over the T passes and, besides them, over passes of the input
 #            seen at other yaws with a small jitter (test-time augmentation): TTA_VIEWS - 1
 #            more encodings of the rotated input, each decoded with its own dropout keys
-STD_KINDS = ("point", "surface", "tta")
+STD_KINDS = ("paper", "point", "surface", "tta")
+# "paper" names the paper's point std (the default): the same as "point".
+STD_ALIASES = {"paper": "point"}
 SURFACE_CHUNK = 64  # mean points per step of the surface-std search: (64, T, D) distances
 # Test-time augmentation: yaws 360 deg * k / TTA_VIEWS about z in the network frame (k > 0;
 # k = 0 is the plain passes); the network saw every yaw in training, so disagreement between
@@ -293,7 +295,7 @@ def complete(
     num_samples: int = DEFAULT_NUM_SAMPLES,
     dropout: bool = True,
     return_samples: bool = False,
-    std_kind: str = "point",
+    std_kind: str = "paper",
     up=None,
 ) -> CompletionResult:
     """Complete a partial cloud and measure per-point uncertainty by MC dropout.
@@ -309,10 +311,11 @@ def complete(
       dropout: False gives the deterministic network; with num_samples=1 that is the
         3DSGrasp baseline (std all 0).
       return_samples: also return every pass (T, D, 3).
-      std_kind: "point" (the paper's): point i's spread over the passes, sqrt(mean_t
-        ||x_t,i - mean_i||^2). "surface": sqrt(mean_t d(mean_i, pass t)^2), the distance from
-        the mean point to the nearest point of each pass; it ignores points sliding along the
-        surface and tracks the error better (eval/completion.py reports them all). "tta":
+      std_kind: "paper" or "point" (the paper's, the default): point i's spread over the
+        passes, sqrt(mean_t ||x_t,i - mean_i||^2). "surface": sqrt(mean_t d(mean_i,
+        pass t)^2), the distance from the mean point to the nearest point of each pass; it
+        ignores points sliding along the surface and tracks the error better
+        (eval/completion.py reports them all). "tta":
         the surface std over the passes and over TTA_VIEWS - 1 augmented views of the input
         (other yaws, a small jitter), each decoded with num_samples // TTA_VIEWS dropout keys
         in the same call; the points and samples are the plain passes'. Input points have
@@ -332,6 +335,7 @@ def complete(
     Raises InputError for a bad cloud (see jaxgrasp.validate.check_cloud) or num_samples < 1.
     """
     graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
+    std_kind = STD_ALIASES.get(std_kind, std_kind)
     key = _as_key(key)
     R = None if up is None else up_rotation(up)
     padded, mask = prepare_partial(partial, cfg.num_input, seed=_key_seed(key))
@@ -355,7 +359,7 @@ def complete_batch(
     keys,
     num_samples: int = DEFAULT_NUM_SAMPLES,
     dropout: bool = True,
-    std_kind: str = "point",
+    std_kind: str = "paper",
     mesh=None,
     up=None,
 ) -> CompletionResult:
@@ -366,6 +370,7 @@ def complete_batch(
     Returns a CompletionResult whose arrays have a leading (B,) axis (no samples).
     """
     graphdef, params, cfg = _resolve(model_or_params, num_samples, std_kind)
+    std_kind = STD_ALIASES.get(std_kind, std_kind)
     keys = [_as_key(k) for k in keys]
     if len(keys) != len(partials) or not partials:
         raise InputError(f"complete_batch: {len(partials)} clouds but {len(keys)} keys")
