@@ -162,6 +162,19 @@ UP_HELP = (
 )
 
 
+
+def _w_u(text: str):
+    """--w-u: a number or a name of `grasp.scorers.W_U_NAMES`."""
+    from jaxgrasp.grasp.scorers import W_U_NAMES
+
+    if text in W_U_NAMES:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number or one of {', '.join(W_U_NAMES)}, got {text!r}") from None
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxgrasp",
@@ -206,7 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--gpd-root", default=None, metavar="DIR", help=GPD_ROOT_HELP)
     gr.add_argument("--num", type=int, default=15, help="grasps kept and rescored (paper: 15)")
     gr.add_argument("--top", type=int, default=5, help="grasps shown in the table")
-    gr.add_argument("--w-u", type=float, default=None, help="W_u (default: 1e5 gpd, 0.1 else)")
+    gr.add_argument("--w-u", type=_w_u, default=None, metavar="W_U",
+                    help="W_u: a number, 'paper' (the default: 1e5 gpd, 0.1 else) or 'rule' "
+                    "(fitted on YCB train and val objects, docs/calibration.md)")  # fmt: skip
     gr.add_argument("--reduction", default="sum",
                     help="how the std in a grasp's closing region becomes its uncertainty U: "
                     "sum (the paper), mean, max, predicted (the mean over predicted points), "

@@ -261,6 +261,7 @@ def test_perceive_completes_then_detects(box, files, tiny_checkpoint, capsys):
         (["--scorer", "gpd"], "dense (ip1/ip2) weights"),
         (["--scorer", "pointnet", "--scorer-weights", "missing.npz"], "missing.npz"),
         (["--w-u", "-1"], "w_u"),
+        (["--scorer", "antipodal", "--w-u", "rule"], "no W_u rule is fitted"),
         (["--top", "0"], "--top"),
     ],
 )

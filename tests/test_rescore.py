@@ -295,6 +295,22 @@ def test_default_w_u():
         scorers.default_w_u("graspnet")
 
 
+def test_w_u_by_name():
+    """DetectConfig's w_u takes "paper" (also None) and "rule" (the fitted values), a number
+    as it is, and names the scorers with a rule when one has none."""
+    from jaxgrasp.grasp.detect import DetectConfig
+
+    for s in ("gpd", "pointnet"):
+        assert DetectConfig(scorer=s).weight == DetectConfig(scorer=s, w_u="paper").weight
+        assert DetectConfig(scorer=s, w_u="paper").weight == scorers.default_w_u(s)
+        assert DetectConfig(scorer=s, w_u="rule").weight == scorers.get_scorer(s).w_u_rule
+    assert DetectConfig(scorer="gpd", w_u=3.0).weight == 3.0
+    with pytest.raises(InputError, match="no W_u rule is fitted for the scorer 'antipodal'"):
+        DetectConfig(scorer="antipodal", w_u="rule")
+    with pytest.raises(InputError, match="one of paper, rule"):
+        DetectConfig(scorer="gpd", w_u="fitted")
+
+
 def test_bad_inputs(scene):
     cps, pts = scene["cps"], scene["points"]
     s, std = np.ones(4, np.float32), np.full(N, 0.001, np.float32)

@@ -36,7 +36,7 @@ from jaxgrasp.grasp.checks import check_points_std, check_support_plane
 from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, HandGeometry, contact_points
 from jaxgrasp.grasp.rescore import REDUCTIONS, rescore_arrays
 from jaxgrasp.grasp.robust import robust_score, support_quality
-from jaxgrasp.grasp.scorers import ScoreInputs, get_scorer, load_scorer
+from jaxgrasp.grasp.scorers import ScoreInputs, get_scorer, load_scorer, named_w_u
 from jaxgrasp.validate import check_cloud, check_count, check_nonnegative, check_vector3
 
 DEFAULT_NUM = 15  # the paper: the 15 best grasps of GPD / PointNetGPD are rescored
@@ -55,8 +55,9 @@ class DetectConfig:
     """How grasps are detected and rescored; the paper's values are the defaults.
 
     scorer: a registered scorer's name (`scorers.SCORERS`: "antipodal", "gpd", "pointnet").
-    num: grasps kept by S and rescored (the paper: 15). w_u: Algorithm 1's weight (None: the
-    scorer's paper value, `scorers.default_w_u`). uncertainty: apply S' = S - w_u * U (needs
+    num: grasps kept by S and rescored (the paper: 15). w_u: Algorithm 1's weight, a number
+    or a name: "paper" (the scorer's paper value, `scorers.default_w_u`; also None) or "rule"
+    (the fitted rule's, `scorers.named_w_u`). uncertainty: apply S' = S - w_u * U (needs
     a std; otherwise S' = S, w_u 0). reduction: how the cropped points' std becomes the
     grasp's uncertainty U (`rescore.REDUCTIONS`; "sum": the paper's). kappa: std weight of
     the robust score over MC samples. geom: the hand. candidates: GPD's search parameters.
@@ -69,7 +70,7 @@ class DetectConfig:
 
     scorer: str = "antipodal"
     num: int = DEFAULT_NUM
-    w_u: float | None = None
+    w_u: float | str | None = None
     uncertainty: bool = True
     reduction: str = "sum"
     kappa: float = 1.0
@@ -83,15 +84,20 @@ class DetectConfig:
         check_count(self.num, "num")
         if self.reduction not in REDUCTIONS:
             raise InputError(f"reduction: expected one of {REDUCTIONS}, got {self.reduction!r}")
-        if self.w_u is not None:
+        if isinstance(self.w_u, str):
+            named_w_u(self.scorer, self.w_u)  # checks the name
+        elif self.w_u is not None:
             object.__setattr__(self, "w_u", check_nonnegative(self.w_u, "w_u"))
         object.__setattr__(self, "kappa", check_nonnegative(self.kappa, "kappa"))
         object.__setattr__(self, "support_plane", check_support_plane(self.support_plane))
 
     @property
     def weight(self) -> float:
-        """W_u as applied when a std is given: w_u, else the scorer's paper value."""
-        return get_scorer(self.scorer).w_u if self.w_u is None else self.w_u
+        """W_u as applied when a std is given: w_u, or the value it names (None: the
+        scorer's paper value)."""
+        if self.w_u is None or isinstance(self.w_u, str):
+            return named_w_u(self.scorer, self.w_u or "paper")
+        return self.w_u
 
 
 @dataclasses.dataclass(frozen=True)

@@ -49,6 +49,15 @@ from jaxgrasp.grasp.pointnet import (
 # "Measuring Uncertainty in Shape Completion to Improve Grasp Quality" (2024), Algorithm 1:
 W_U_GPD = 1e5  # W_u for GPD scores (CNN logit differences, hundreds to thousands)
 W_U_PROB = 0.1  # W_u for scores in [0, 1] (PointNetGPD probabilities)
+# W_u by rule (docs/calibration.md, "The W_u rule"): the exchange rate between U and S of a
+# logistic model of success on both (centred within each placement, standardised), fitted on
+# per-grasp outcomes of YCB train and val objects only (`eval/w_u_rule.py`), for the paper's
+# U (point std summed over the closing region). For both learned scorers U did not lower
+# the odds of success there (its coefficient was >= 0), so the rule gives W_u = 0.
+W_U_RULE_GPD = 0.0
+W_U_RULE_POINTNET = 0.0
+# The names `DetectConfig.w_u` and `--w-u` take besides a number.
+W_U_NAMES = ("paper", "rule")
 POINTNET_FILTER = "pointnet_points"  # filters key: too few points for PointNetGPD
 _CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 # GPD grasp images per lax.map step by JAX backend (CandidateConfig.image_batch "auto"); a
@@ -90,7 +99,7 @@ class Scorer:
     no weights. weights: the default weights file. w_u: the paper's W_u for this score's
     scale. model_type: the loaded model's class. rejects: the `filters` key counting the
     candidates the scorer refused, if it refuses any. weights_kind: how error messages name
-    the weights file.
+    the weights file. w_u_rule: W_u by the fitted rule (None: no rule fitted for it).
     """
 
     name: str
@@ -101,6 +110,7 @@ class Scorer:
     model_type: type | None = None
     rejects: str | None = None
     weights_kind: str = "weights"
+    w_u_rule: float | None = None
 
 
 _REGISTRY: dict[str, Scorer] = {}
@@ -123,6 +133,21 @@ def get_scorer(name: str) -> Scorer:
 def default_w_u(scorer: str) -> float:
     """The paper's W_u for a scorer's name ("gpd" W_U_GPD; "pointnet", "antipodal" W_U_PROB)."""
     return get_scorer(scorer).w_u
+
+
+def named_w_u(scorer: str, name: str) -> float:
+    """W_u of a scorer by name: "paper" (the paper's value) or "rule" (the fitted rule's)."""
+    sc = get_scorer(scorer)
+    if name == "paper":
+        return sc.w_u
+    if name == "rule":
+        if sc.w_u_rule is None:
+            fitted = [n for n, x in _REGISTRY.items() if x.w_u_rule is not None]
+            raise InputError(f"w_u: no W_u rule is fitted for the scorer {scorer!r} (it is "
+                             f"for {', '.join(fitted)}); give a number or 'paper'")  # fmt: skip
+        return sc.w_u_rule
+    raise InputError(f"w_u: expected a number >= 0 or one of {', '.join(W_U_NAMES)}, "
+                     f"got {name!r}")  # fmt: skip
 
 
 def load_scorer(scorer: str, weights: str | os.PathLike | object | None = None):
@@ -209,7 +234,9 @@ def _score_pointnet(model, x: ScoreInputs):
 register_scorer(Scorer("antipodal", _score_antipodal, W_U_PROB))
 register_scorer(Scorer("gpd", _score_gpd, W_U_GPD, load=_load_gpd,
                        weights=_CHECKPOINTS / "grasp_gpd" / "dense.npz",  # save_dense_weights
-                       model_type=GPDLeNet, weights_kind="dense (ip1/ip2) weights"))  # fmt: skip
+                       model_type=GPDLeNet, weights_kind="dense (ip1/ip2) weights",
+                       w_u_rule=W_U_RULE_GPD))  # fmt: skip
 register_scorer(Scorer("pointnet", _score_pointnet, W_U_PROB, load=load_weights,
                        weights=_CHECKPOINTS / "grasp_pointnet" / "weights.npz",  # save_weights
-                       model_type=PointNetGPD, rejects=POINTNET_FILTER))  # fmt: skip
+                       model_type=PointNetGPD, rejects=POINTNET_FILTER,
+                       w_u_rule=W_U_RULE_POINTNET))  # fmt: skip
