@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     md = R.markdown(summary, header)
     if views := R.view_table(done):
         md += "\nThe completion per view (predicted points; mean over views):\n\n" + views
+        md += ("\nThe estimates against the true error E, grasp by grasp:\n\n"
+               + R.error_table(summary))  # fmt: skip
     with atomic_path(a.out / "calibration.md") as tmp:
         tmp.write_text(md)
     R.write_csv(a.out / "calibration.csv", summary)

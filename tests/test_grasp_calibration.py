@@ -6,6 +6,7 @@ import pytest
 
 from jaxgrasp.experiments import grasp_calibration as GC
 from jaxgrasp.experiments import grasp_calibration_report as R
+from jaxgrasp.grasp.rescore import REDUCTIONS
 
 
 def test_auc_counts_ties_half_and_needs_both_classes():
@@ -61,6 +62,29 @@ def test_summary_finds_the_uncertainty_that_decides():
     assert set(out["per_object"]["S"]) == {"a", "b"}
     md = R.markdown(R.summarise(done, ["gpd"]), "header")
     assert "| -U point/sum | 1.000" in md and "AUC per object (gpd)" in md
+
+
+def test_error_table_separates_tracking_the_error_from_predicting_failure():
+    """E decides nothing (outcomes by U point/sum); the tta U is E plus noise: it tracks E
+    (high Spearman), and neither E nor it lowers the odds given S, while U point/sum does."""
+    rng = np.random.default_rng(5)
+    done = {}
+    for name in "abc":
+        d = _records(rng, placements=20, n=10)
+        e = rng.random((20, 10))
+        for r in GC.TRUTH:
+            d[f"gpd/e/{r}"] = e
+        for r in REDUCTIONS:
+            d[f"gpd/u/tta/{r}"] = e + 0.05 * rng.random((20, 10))
+        done[name] = d
+    table = R.error_table(R.summarise(done, ["gpd"]))
+    rows = {line.split("|")[2].strip(): line.split("|")[3:7] for line in table.splitlines()[2:]}
+    assert float(rows["U tta"][0]) > 0.95 and float(rows["E (the truth)"][0]) == 1.0
+    b_e, lo, hi = (float(x) for x in rows["E (the truth)"][2].replace("[", "").replace(
+        "]", "").replace(",", "").split())  # fmt: skip
+    assert lo < 0 < hi and abs(b_e) < 0.5
+    b_u = float(rows["U point"][3].split()[0])
+    assert b_u < -2  # the sum of the point std decides: a large negative coefficient
 
 
 def test_one_placement_of_the_box_end_to_end(tiny_checkpoint, menagerie_root, tmp_path):

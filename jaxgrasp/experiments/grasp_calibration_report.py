@@ -317,6 +317,60 @@ def _centred(x: np.ndarray, groups) -> np.ndarray:
     return out
 
 
+def _within_fit(t: dict, column: str, groups) -> tuple[float, float, np.ndarray]:
+    """(b_S, b_X, sd): a logistic model of success on (S, X = t[column]), both centred within
+    each placement and standardised; its coefficients per standard deviation, and the sds."""
+    x = _centred(np.stack([t["score"], t[column]], axis=1), groups)
+    sd = np.maximum(x.std(0), 1e-12)
+    w = logistic_fit(x / sd, t["success"].astype(float))
+    return float(w[1]), float(w[2]), sd
+
+
+def _b_interval(t: dict, column: str, groups, draws: int = 200, seed: int = 0):
+    """(b_X, lo, hi): `_within_fit`'s b_X and its 95% interval, placements resampled."""
+    b = _within_fit(t, column, groups)[1]
+    rng = np.random.default_rng(seed)
+    vals = []
+    for _ in range(draws):
+        pick = [groups[j] for j in rng.integers(len(groups), size=len(groups))]
+        rows = np.concatenate(pick)
+        sub = {k: t[k][rows] for k in ("score", "success", column)}
+        starts = np.cumsum([0] + [len(g) for g in pick])
+        vals.append(_within_fit(sub, column, [np.arange(a, z) for a, z in
+                                              zip(starts[:-1], starts[1:], strict=True)])[1])
+    return b, float(np.percentile(vals, 2.5)), float(np.percentile(vals, 97.5))
+
+
+def error_table(summary: dict) -> str:
+    """Does each estimate track the true error, and does the true error predict failure?
+    Per scorer: the Spearman correlation over executed grasps of U (each estimator, mean and
+    sum over the closing region) with the true error E of the same reduction; and, for U and
+    for E, the coefficient per sd of a within-placement logistic model of success on (S, X),
+    with a 95% interval over resampled placements: below zero where X lowers the odds of a
+    grasp that S rates the same."""
+    from scipy.stats import spearmanr
+
+    lines = ["| scorer | X | Spearman(X, E mean) | Spearman(X, E sum) | b_X per sd, given S "
+             "(mean) [95% CI] | b_X per sd, given S (sum) [95% CI] |",
+             "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    for s, d in summary.items():
+        t = d["table"]
+        if "e/mean" not in t or not len(t["score"]):
+            continue
+        groups = _groups(t)
+        rows = [(f"U {e}", f"u/{e}/mean", f"u/{e}/sum") for e in ESTIMATORS
+                if f"u/{e}/mean" in t]  # fmt: skip
+        rows.append(("E (the truth)", "e/mean", "e/sum"))
+        for name, mean_col, sum_col in rows:
+            rho_m = spearmanr(t[mean_col], t["e/mean"])[0]
+            rho_s = spearmanr(t[sum_col], t["e/sum"])[0]
+            b = [_b_interval(t, c, groups) for c in (mean_col, sum_col)]
+            cell = lambda v: f"{v[0]:+.3f} [{v[1]:+.3f}, {v[2]:+.3f}]"
+            lines.append(f"| {s} | {name} | {_f(rho_m)} | {_f(rho_s)} | {cell(b[0])} | "
+                         f"{cell(b[1])} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def fit_w_u(done: dict[str, dict], scorer: str, variant: str = PAPER_VARIANT) -> dict:
     """The W_u that puts U on the scale of S for one scorer: a logistic model of success on
     (S, U), both centred within each placement and standardised, fitted on `done` (never the
@@ -326,11 +380,8 @@ def fit_w_u(done: dict[str, dict], scorer: str, variant: str = PAPER_VARIANT) ->
     "b_u" (per standard deviation), "sd_s", "sd_u", "grasps", "placements", "objects"}."""
     t = grasp_table(done, scorer)
     groups = _groups(t)
-    x = _centred(np.stack([t["score"], t[f"u/{variant}"]], axis=1), groups)
-    sd = np.maximum(x.std(0), 1e-12)
-    w = logistic_fit(x / sd, t["success"].astype(float))
-    b_s, b_u = float(w[1]), float(w[2])
+    b_s, b_u, sd = _within_fit(t, f"u/{variant}", groups)
     w_u = 0.0 if b_u >= 0 else (-(b_u / sd[1]) / (b_s / sd[0]) if b_s > 0 else None)
     return {"w_u": w_u, "b_s": b_s, "b_u": b_u, "sd_s": float(sd[0]),
-            "sd_u": float(sd[1]), "grasps": int(len(x)), "placements": len(groups),
+            "sd_u": float(sd[1]), "grasps": int(len(t["score"])), "placements": len(groups),
             "objects": sorted(done), "variant": variant, "scorer": scorer}  # fmt: skip
