@@ -281,9 +281,10 @@ def write_csv(path: Path, summary: dict) -> None:
         csv.writer(f).writerows(rows)
 
 
-def decile_figure(path: Path, summary: dict, variants=(PAPER_VARIANT, "surface/sum")) -> None:
-    """Success rate by decile of U, per scorer: one line per variant, the overall rate
-    dashed."""
+def decile_figure(path: Path, summary: dict, variants=(PAPER_VARIANT, "surface/sum", "tta/sum"),
+                  truth: str = "sum") -> None:  # fmt: skip
+    """Success rate by decile of U, per scorer: one line per variant the records hold, one for
+    the true error E (`truth`'s reduction) where they hold it, the overall rate dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -292,14 +293,18 @@ def decile_figure(path: Path, summary: dict, variants=(PAPER_VARIANT, "surface/s
     fig, axes = plt.subplots(1, len(summary), figsize=(5 * len(summary), 3.6), squeeze=False)
     for ax, (s, d) in zip(axes[0], summary.items(), strict=True):
         t, succ = d["table"], d["table"]["success"].astype(bool)
-        for v in variants:
-            u = t[f"u/{v}"]
+        lines = [(f"u/{v}", f"U: {v}", "o-") for v in variants]
+        lines.append((f"e/{truth}", f"E: the true error, {truth}", "s--"))
+        for col, label, style in lines:
+            if col not in t:
+                continue
+            u = t[col]
             edges = np.quantile(u, np.linspace(0, 1, 11))
             idx = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, 9)
             rate = [succ[idx == k].mean() if (idx == k).any() else np.nan for k in range(10)]
-            ax.plot(np.arange(1, 11), 100 * np.array(rate), "o-", label=f"U: {v}")
+            ax.plot(np.arange(1, 11), 100 * np.array(rate), style, label=label)
         ax.axhline(100 * succ.mean(), ls="--", c="k", lw=0.8, label="all grasps")
-        ax.set(xlabel="decile of U (1 = most certain)", ylabel="success (%)",
+        ax.set(xlabel="decile of U or E (1 = most certain, least error)", ylabel="success (%)",
                title=f"{s}: {len(succ)} grasps")  # fmt: skip
         ax.legend(fontsize=7)
     fig.tight_layout()
