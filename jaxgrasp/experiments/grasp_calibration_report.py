@@ -46,7 +46,7 @@ from jaxgrasp.grasp.scorers import default_w_u
 
 INVALID = OUTCOMES.index("invalid")
 PAPER_VARIANT = "point/sum"  # the paper's U: the per-point std summed over the closing region
-LOGISTIC_VARIANTS = ("point/sum", "surface/sum", "point/pads", "surface/pads")
+LOGISTIC_VARIANTS = ("point/sum", "surface/sum", "tta/sum", "point/pads", "surface/pads")
 
 
 def auc(score: np.ndarray, success: np.ndarray) -> float:
@@ -111,6 +111,8 @@ def ranking_scores(t: dict, scorer: str) -> dict[str, np.ndarray]:
     out["robust"] = t["robust"]
     out |= {f"-E {r}": -t[f"e/{r}"] for r in TRUTH if f"e/{r}" in t}
     for v in LOGISTIC_VARIANTS:
+        if f"u/{v}" not in t:
+            continue
         prob = np.full(len(t["score"]), np.nan)
         feats = np.stack([t["score"], t[f"u/{v}"]], axis=1)
         for name in np.unique(t["object"]):
