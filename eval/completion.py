@@ -44,11 +44,12 @@ def main(argv=None) -> int:
         return 2
     rows = CE.evaluate(model, names, a.views, a.samples, a.seed)
     text = CE.table(rows)
-    print(f"{len(rows)} views of {len(names)} objects, checkpoint {ckpt}, "
+    name = a.checkpoint or "the shipped completion_small"
+    print(f"{len(rows)} views of {len(names)} objects, checkpoint {name}, "
           f"T = {a.samples}, {time.perf_counter() - t0:.0f} s\n\n{text}")  # fmt: skip
     if a.out:
         out = Path(a.out)
-        write_json(out / "results.json", {"checkpoint": str(ckpt), "rows": rows,
+        write_json(out / "results.json", {"checkpoint": name, "rows": rows,
                                           "config": vars(a)})  # fmt: skip
         with atomic_path(out / "table.md") as tmp:
             tmp.write_text(text + "\n")
