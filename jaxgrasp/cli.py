@@ -162,7 +162,6 @@ UP_HELP = (
 )
 
 
-
 def _w_u(text: str):
     """--w-u: a number or a name of `grasp.scorers.W_U_NAMES`."""
     from jaxgrasp.grasp.scorers import W_U_NAMES
@@ -174,6 +173,7 @@ def _w_u(text: str):
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected a number or one of {', '.join(W_U_NAMES)}, got {text!r}") from None
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(

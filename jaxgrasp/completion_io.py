@@ -21,6 +21,8 @@ def completion_arrays(
 ) -> dict:
     """The arrays of a completion file from a CompletionResult (all in the caller's frame);
     support_plane (4,): the table of a scene the object was found on, kept for its grasps."""
+    from jaxgrasp.models.inference import STD_ALIASES
+
     out = {
         "points": np.asarray(result.points, np.float32),
         "std": np.asarray(result.std, np.float32),
@@ -32,7 +34,7 @@ def completion_arrays(
         "norm_center": np.asarray(result.norm_center, np.float32),
         "norm_scale": np.asarray(result.norm_scale, np.float32),
         "norm_rotation": np.asarray(getattr(result, "norm_rotation", np.eye(3)), np.float32),
-        "std_kind": np.array({"paper": "point"}.get(std_kind, std_kind)),  # one name a kind
+        "std_kind": np.array(STD_ALIASES.get(std_kind, std_kind)),  # one name a kind
     }
     if result.samples is not None:
         out["samples"] = np.asarray(result.samples, np.float16)

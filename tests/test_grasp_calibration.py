@@ -145,7 +145,7 @@ def test_truth_errors_measure_the_completion_inside_the_closing_region():
     points[(truth[:, 0] > 0.005) & (np.abs(truth[:, 1]) <= 0.02), 2] += 0.003
     strip = left & (np.abs(truth[:, 1]) < 0.004)
     points = points[~strip]
-    e = GC.truth_errors(boxes, points, truth)
+    e = GC.truth_errors(boxes, points, truth, *GC.truth_distances(points, truth))
     assert e["e/mean"][0] == pytest.approx(0.003, abs=2e-4) and e["e/mean"][1] < 1e-9
     assert e["e/max"][0] == pytest.approx(0.003, abs=1e-6) and e["e/sum"][1] < 1e-9
     assert e["e/missed"][0] > 0 and e["e/missed"][1] == 0

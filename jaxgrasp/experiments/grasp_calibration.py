@@ -41,7 +41,7 @@ from jaxgrasp.grasp.contact_box import crop_masks
 from jaxgrasp.grasp.detect import DetectConfig
 from jaxgrasp.grasp.rescore import REDUCTIONS, rescore_arrays
 from jaxgrasp.grasp.scorers import get_scorer
-from jaxgrasp.models.inference import surface_std
+from jaxgrasp.models.inference import point_std, surface_std
 from jaxgrasp.models.metrics import spearman_std_error
 from jaxgrasp.perception import PerceiveConfig, complete_cloud, perceive
 from jaxgrasp.sim.config import check_impl
@@ -130,19 +130,23 @@ def uncertainties(res, points, std_by_estimator: dict) -> dict:
 def std_estimates(mc) -> dict:
     """{estimator: (N,) std} of one completion made with std_kind "tta" and its samples
     kept: the point std and the surface std from its T passes, the TTA std as returned."""
-    points, samples = np.asarray(mc.points), np.asarray(mc.samples)
     seen = np.asarray(mc.is_input)
-    point = np.sqrt(np.mean(np.sum(np.square(samples - points), axis=-1), axis=0))
+    point = np.asarray(point_std(mc.points, mc.samples))
     surface = np.asarray(surface_std(mc.points, mc.samples))
     return {"point": np.where(seen, 0.0, point), "surface": np.where(seen, 0.0, surface),
             "tta": np.asarray(mc.std)}  # fmt: skip
 
 
-def truth_errors(contact_points, points, truth) -> dict:
+def truth_distances(points, truth) -> tuple[np.ndarray, np.ndarray]:
+    """(err (N,), gap (M,)): each completed point's distance to the true surface samples, and
+    each true sample's distance to the completed cloud (m)."""
+    return cKDTree(truth).query(points)[0], cKDTree(points).query(truth)[0]
+
+
+def truth_errors(contact_points, points, truth, err, gap) -> dict:
     """{f"e/{r}": (K,)} of K grasps (contact boxes (K, 8, 3)) on the completed cloud `points`
-    (N, 3) against the true surface samples `truth` (M, 3), all in the world frame (`TRUTH`)."""
-    err = cKDTree(truth).query(points)[0]
-    gap = cKDTree(points).query(truth)[0]
+    (N, 3) against the true surface samples `truth` (M, 3), all in the world frame (`TRUTH`);
+    err, gap: their `truth_distances`."""
     box = np.asarray(crop_masks(contact_points, points))
     n = np.maximum(box.sum(1), 1)
     true_box = np.asarray(crop_masks(contact_points, truth))
@@ -166,8 +170,8 @@ def perceive_candidates(cloud, T_cam, model, config: CalibrationConfig, seed: in
     stds = std_estimates(mc)
     seen = np.asarray(mc.is_input)
     if truth is not None:
-        err = cKDTree(truth).query(points)[0]
-        out["cd_l1"] = np.float64(0.5 * (err.mean() + cKDTree(points).query(truth)[0].mean()))
+        err, gap = truth_distances(points, truth)
+        out["cd_l1"] = np.float64(0.5 * (err.mean() + gap.mean()))
         out["seen_error"] = np.float64(err[seen].mean())  # the sensor's noise, a frame check
         for e, std in stds.items():
             out[f"spearman/{e}"] = np.float64(spearman_std_error(std[~seen], err[~seen]))
@@ -192,7 +196,8 @@ def perceive_candidates(cloud, T_cam, model, config: CalibrationConfig, seed: in
         for v, u in uncertainties(res, points, stds).items():
             rec[p + f"u/{v}"][:k] = u
         if truth is not None and k:
-            for f, e in truth_errors(np.asarray(res.contact_points), points, truth).items():
+            cps = np.asarray(res.contact_points)
+            for f, e in truth_errors(cps, points, truth, err, gap).items():
                 rec[p + f][:k] = e
         out.update(rec)
     return out

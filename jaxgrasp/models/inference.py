@@ -133,6 +133,12 @@ TTA_VIEWS = 4
 TTA_JITTER = 0.005
 
 
+def point_std(mean: Float[Array, "d 3"], dense: Float[Array, "t d 3"]) -> Float[Array, " d"]:
+    """The paper's per-point std: sqrt(mean_t ||dense_t,i - mean_i||^2), point i's spread
+    over the passes (in the units of the points)."""
+    return jnp.sqrt(jnp.mean(jnp.sum(jnp.square(dense - mean), axis=-1), axis=0))
+
+
 @jax.jit
 def surface_std(mean: Float[Array, "d 3"], dense: Float[Array, "t d 3"]) -> Float[Array, " d"]:
     """RMS over the passes of the distance from each mean point to that pass's cloud.
@@ -186,7 +192,7 @@ def _complete(graphdef, params, padded, mask, key, num_samples, dropout, return_
         views = _augmented_views(model, graphdef, params, x_in, key, num_samples, dropout)
         std = surface_std(mean, jnp.concatenate([dense, views]))
     else:
-        std = jnp.sqrt(jnp.mean(jnp.sum(jnp.square(dense - mean), axis=-1), axis=0))
+        std = point_std(mean, dense)
     std = jnp.where(is_input, 0.0, std)
     samples = denormalize(dense, center, scale) if return_samples else None
     points = denormalize(mean, center, scale).at[cfg.num_folded :].set(partial)
