@@ -96,12 +96,11 @@ from jaxgrasp.experiments.gpd_reference import (
     reference_dir,
     same_hand,
 )
-from jaxgrasp.grasp.buckets import MIN_BUCKET, pad_indices
+from jaxgrasp.grasp.buckets import pad_indices
 from jaxgrasp.grasp.candidates import CandidateConfig, grasp_candidates
-from jaxgrasp.grasp.gpd_images import gpd_shadow, hand_images
 from jaxgrasp.grasp.gpd_net import gpd_score
 from jaxgrasp.grasp.gripper import GPD_2F85_REFERENCE, ROBOTIQ_2F85, HandGeometry
-from jaxgrasp.grasp.scorers import load_scorer
+from jaxgrasp.grasp.scorers import gpd_hand_images, load_scorer
 
 IMAGE_BATCH = 32  # grasp images per lax.map step, as the detector
 TARGET_SPEEDUP, TARGET_FOUND = 5.0, 0.80  # issue brief
@@ -124,18 +123,6 @@ def timed(fn, repeats: int, budget_s: float):
         spent += runs[-1]
     run = statistics.median(runs)
     return (max(first - run, 0.0), run), out
-
-
-def _images(points, normals, camera, full, hands):
-    """GPD's images of the hands, with the shadow from the camera (none for full clouds) padded
-    by MIN_BUCKET masked points, as the detector pads it."""
-    shadow = (np.zeros((0, 3), np.float32) if full
-              else gpd_shadow(points, camera[None], seed=0).astype(np.float32))  # fmt: skip
-    shadow = np.concatenate([shadow, np.zeros((MIN_BUCKET, 3), np.float32)])
-    shadow_mask = np.arange(len(shadow)) < len(shadow) - MIN_BUCKET
-    mask = np.ones(len(points), bool)
-    return hand_images(points, normals, mask, shadow, shadow_mask, *hands,
-                       batch_size=IMAGE_BATCH)  # fmt: skip
 
 
 def time_stages(points, camera, full, samples, key, model, args) -> dict:
@@ -162,7 +149,10 @@ def time_stages(points, camera, full, samples, key, model, args) -> dict:
         return {**out, "busy": busy}
     idx = pad_indices(valid)[0]  # as the detector pads them
     hands = (cands.rotations[idx], cands.samples[idx], cands.bottoms[idx], cands.centers[idx])
-    out["images"], imgs = t(lambda: _images(points, normals, camera, full, hands))
+    mask = np.ones(len(points), bool)
+    shadow_from = None if full else camera  # GPD takes no shadow of a complete cloud
+    out["images"], imgs = t(lambda: gpd_hand_images(points, normals, mask, shadow_from, key,
+                                                    hands, IMAGE_BATCH))  # fmt: skip
     out["classification"] = t(lambda: gpd_score(model, imgs))[0]
     out["num_images"] = int(len(idx))
     return {**out, "busy": busy}

@@ -203,12 +203,20 @@ def resolve_image_batch(setting) -> int | None:
     return GPD_IMAGE_BATCH.get(jax.default_backend()) if setting == "auto" else setting
 
 
+def gpd_hand_images(points, normals, mask, camera, key, hands, image_batch="auto"):
+    """GPD's images of `hands` (rotations, samples, bottoms, centers) as the detector makes
+    them: the cloud's points under `mask`, its shadow seen from `camera` (None: no shadow, a
+    complete cloud), padded (`gpd_shadow_points`)."""
+    shadow, shadow_mask = gpd_shadow_points(np.asarray(points)[np.asarray(mask)], camera, key)
+    return hand_images(points, normals, mask, shadow, shadow_mask, *hands,
+                       batch_size=resolve_image_batch(image_batch))  # fmt: skip
+
+
 def _score_gpd(model, x: ScoreInputs):
-    shadow, shadow_mask = gpd_shadow_points(np.asarray(x.points)[x.mask], x.camera, x.key)
     c, i = x.cands, x.idx
-    images = hand_images(x.points, x.normals, x.mask, shadow, shadow_mask, c.rotations[i],
-                         c.samples[i], c.bottoms[i], c.centers[i],
-                         batch_size=resolve_image_batch(x.image_batch))  # fmt: skip
+    hands = (c.rotations[i], c.samples[i], c.bottoms[i], c.centers[i])
+    images = gpd_hand_images(x.points, x.normals, x.mask, x.camera, x.key, hands,
+                             x.image_batch)  # fmt: skip
     return gpd_score(model, images), x.real
 
 
