@@ -318,16 +318,6 @@ def caps_label(caps: tuple[int, int]) -> str:
     return "no caps" if caps == (-1, -1) else f"caps {caps[0]}:{caps[1]}"
 
 
-def with_caps(pairs: int, points: int, batch_hulls: bool = True):
-    """The default SimConfig with MJX's contact caps set (-1: no cap) and its hulls batched
-    or not (`PhysicsConfig.mjx_batch_hulls`)."""
-    from jaxgrasp.sim.config import PhysicsConfig, SimConfig
-
-    physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points,
-                            mjx_batch_hulls=batch_hulls)  # fmt: skip
-    return SimConfig(physics=physics)
-
-
 def time_rollout(scene, qpos0, ctrl, steps: int, impl: str, repeats: int,
                  linesearch: str = "early"):  # fmt: skip
     from jaxgrasp.sim import engines
@@ -347,6 +337,7 @@ def bench_worlds(a, default_caps) -> tuple[list[tuple], dict]:
     """Time every (object, worlds, caps, hulls, line search) of the arguments: table rows
     (object, hulls, impl label, worlds, compile s, run s, invalid share, reachable share)
     and impl jax's run seconds by (object, worlds, line search, caps, hulls)."""
+    from jaxgrasp.sim.config import with_mjx_caps
     from jaxgrasp.sim.scene import scene_for
 
     rows, jax_runs = [], {}
@@ -357,7 +348,7 @@ def bench_worlds(a, default_caps) -> tuple[list[tuple], dict]:
                                             a.seed)  # fmt: skip
         for n, caps, hm in itertools.product(a.worlds, a.caps, a.hulls):
             same = caps == default_caps and hm == "batched"
-            capped = scene if same else scene_for(name, with_caps(*caps, hm == "batched"))
+            capped = scene if same else scene_for(name, with_mjx_caps(*caps, hm == "batched"))
             for ls in a.linesearch if a.impl == "jax" else ["early"]:
                 comp, run, bad = time_rollout(capped, qpos0[:n], ctrl[:n], a.steps, a.impl,
                                               a.repeats, ls)  # fmt: skip

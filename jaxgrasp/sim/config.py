@@ -211,6 +211,14 @@ class SimConfig:
     grasps_per_trial: int = 5  # the paper tries the top 5 grasps
 
 
+def with_mjx_caps(pairs: int, points: int, batch_hulls: bool = True) -> SimConfig:
+    """The default SimConfig with MJX's contact caps set (`PhysicsConfig.mjx_max_geom_pairs`,
+    `mjx_max_contact_points`; -1: no cap) and its hulls batched or not (`mjx_batch_hulls`)."""
+    physics = PhysicsConfig(mjx_max_geom_pairs=pairs, mjx_max_contact_points=points,
+                            mjx_batch_hulls=batch_hulls)  # fmt: skip
+    return SimConfig(physics=physics)
+
+
 def check_impl(impl: str) -> str:
     """impl, checked: "c" (MuJoCo's C engine), "jax" (MJX) or "warp" (MJX on MuJoCo Warp)."""
     if impl not in IMPLS:
