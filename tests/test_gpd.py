@@ -196,6 +196,44 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     assert not np.asarray(far).any()
 
 
+def test_shadow_blocks_cover_every_volume(vectors):
+    """Each shadow block's points lie within its radius; every block holding a point inside
+    a hand's volume is among the blocks `hand_images` reads for it; and the "sum" shadow is
+    the same bits whatever order the shadow points come in."""
+    from jaxgrasp.grasp.gpd_image import DEFAULT_GEOMETRY, cropped_unit
+    from jaxgrasp.grasp.gpd_images import _block_hits, hand_images, shadow_blocks
+
+    pts, nrm, mask, sh, sh_mask, rot, sample, bottom, center = _scene_args(vectors, 1, np.float32)
+    blocks, bmask, centres, radii = shadow_blocks(sh, sh_mask, block=16)
+    assert bmask.sum() == sh_mask.sum() and not bmask[-1].any() and radii[-1] < 0
+    dist = np.linalg.norm(blocks - centres[:, None], axis=-1)
+    assert np.all(dist[bmask] <= np.repeat(radii, 16).reshape(dist.shape)[bmask])
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(-0.6, 0.6, 6)
+    rots = np.stack([rot @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)],
+                                     [0, np.sin(a), np.cos(a)]], np.float32) for a in angles])
+    hands = (rots.astype(np.float32), np.stack([sample] * 6),
+             np.float32(bottom) + rng.uniform(-0.02, 0.02, 6).astype(np.float32),
+             np.float32(center) + rng.uniform(-0.01, 0.01, 6).astype(np.float32))  # fmt: skip
+    flat, fmask = blocks.reshape(-1, 3), bmask.reshape(-1)
+    hits_any = 0
+    for h in zip(*hands, strict=True):
+        hand = tuple(jnp.asarray(x) for x in h)
+        hit = np.asarray(_block_hits(jnp.asarray(centres), jnp.asarray(radii), hand,
+                                     DEFAULT_GEOMETRY, jnp.float32))  # fmt: skip
+        inside = np.asarray(cropped_unit(flat, fmask, *hand, DEFAULT_GEOMETRY, jnp.float32)[1])
+        needed = inside.reshape(bmask.shape).any(axis=1)
+        assert np.all(hit[needed]) and hit.sum() < len(hit) - 1  # a cull, and a safe one
+        hits_any += int(needed.sum())
+    assert hits_any > 0
+    images = np.asarray(hand_images(pts, nrm, mask, sh, sh_mask, *hands))
+    perm = rng.permutation(len(sh))
+    shuffled = np.asarray(hand_images(pts, nrm, mask, sh[perm], sh_mask[perm], *hands))
+    np.testing.assert_array_equal(shuffled, images)
+    np.testing.assert_array_equal(images, np.asarray(grasp_images(pts, nrm, mask, sh, sh_mask,
+                                                                  *hands)))  # fmt: skip
+
+
 def test_bad_shapes_raise():
     z = np.zeros((4, 3), np.float32)
     with pytest.raises(InputError, match="normals"):

@@ -76,7 +76,7 @@ def _dims(geom: ImageGeometry):
     """(depth, width, height) of the image volume, meters."""
     return geom.volume_depth, geom.volume_width, geom.volume_height
 
-def _hand_frame(points, rot, sample, real):
+def hand_frame(points, rot, sample, real):
     """p' = R^T (p - s) per point, written out so no matmul precision mode can round it."""
     d = points.astype(real) - sample.astype(real)
     r = rot.astype(real)
@@ -103,18 +103,33 @@ def _unit_coords(p, mask, bottom, center, geom: ImageGeometry, real):
     )
     return u.T, inside
 
-def _dilate_normalise_u8(img: Float[Array, "h w c"], real) -> UInt8[Array, "h w c"]:
-    """3x3 max filter, joint min-max to [0, 1] (cv::normalize, CV_32F), x255, round, uint8."""
+def _dilate_normalise_u8(img: Float[Array, "h w c"], groups, real) -> UInt8[Array, "h w c"]:
+    """Per group of channels (`groups`: (start, stop) pairs covering the channels): 3x3 max
+    filter, joint min-max to [0, 1] (cv::normalize, CV_32F), x255, round, uint8.
+
+    The filter and the rest run once over all channels (the groups' ranges broadcast to
+    their channels): the same bits as image by image, in one pass instead of one per group.
+    """
     # All values are >= 0, so zero padding equals OpenCV's ignoring of outside pixels.
     pad = jnp.pad(img, ((1, 1), (1, 1), (0, 0)))
     rows = jnp.maximum(jnp.maximum(pad[:-2], pad[1:-1]), pad[2:])
     dil = jnp.maximum(jnp.maximum(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:])
-    lo, hi = dil.min(), dil.max()
+    top, bot = dil.max(axis=(0, 1)), dil.min(axis=(0, 1))
+    hi = jnp.concatenate([jnp.broadcast_to(top[a:b].max(), (b - a,)) for a, b in groups])
+    lo = jnp.concatenate([jnp.broadcast_to(bot[a:b].min(), (b - a,)) for a, b in groups])
     rng = hi.astype(real) - lo.astype(real)
     scale = jnp.where(rng > _DBL_EPSILON, 1.0 / rng, 0.0).astype(jnp.float32)
     shift = -(lo.astype(real) * scale.astype(real)).astype(jnp.float32)
     y = dil * scale + shift
     return jnp.clip(jnp.round(y * jnp.float32(255.0)), 0, 255).astype(jnp.uint8)
+
+
+# Channel groups normalised together: per projection the normals image (3 channels), then
+# the depth image, in `point_channels`' order; the shadow images one by one.
+_POINT_GROUPS = tuple((4 * i + a, 4 * i + b) for i in range(NUM_PROJECTIONS)
+                      for a, b in ((0, 3), (3, 4)))  # fmt: skip
+_SHADOW_GROUPS = tuple((i, i + 1) for i in range(NUM_PROJECTIONS))
+
 
 def geometry_dtype(points, rots):
     """The dtype the hand-frame geometry is computed in: the points' and rotations' dtype,
@@ -167,15 +182,13 @@ def point_channels(points, normals, mask, hand, geom, real, order):
     """uint8 (size, size, 12): [nx, ny, nz, depth] of each projection, from the points."""
     size = geom.image_size
     dep_p, seg_p = pixel_streams(*cropped_unit(points, mask, *hand, geom, real), size, real)
-    n_hand = _hand_frame(jnp.asarray(normals), hand[0], jnp.zeros((3,), real), real)
+    n_hand = hand_frame(jnp.asarray(normals), hand[0], jnp.zeros((3,), real), real)
     abs_n = jnp.abs(n_hand).astype(jnp.float32)
     nrm, davg = accumulate(abs_n, dep_p, seg_p, real, order)
     depth = jnp.where(seg_p[2] > 0, (1.0 - davg.astype(real)).astype(jnp.float32), 0.0)
-    groups = []
-    for i in range(NUM_PROJECTIONS):
-        for img in (nrm[i], depth[i][:, None]):
-            groups.append(_dilate_normalise_u8(img.reshape(size, size, -1), real))
-    return jnp.concatenate(groups, axis=-1)
+    raw = jnp.concatenate([part for i in range(NUM_PROJECTIONS)
+                           for part in (nrm[i], depth[i][:, None])], axis=-1)  # fmt: skip
+    return _dilate_normalise_u8(raw.reshape(size, size, -1), _POINT_GROUPS, real)
 
 def shadow_channels(shadow, shadow_mask, hand, geom, real, order, shadow_mean):
     """uint8 (size, size, 3): the shadow channel of each projection."""
@@ -185,9 +198,8 @@ def shadow_channels(shadow, shadow_mask, hand, geom, real, order, shadow_mean):
     hit_s = count_s > 0
     smax = jnp.max(jnp.where(hit_s, savg, -jnp.inf), axis=1, keepdims=True)
     shade = jnp.where(hit_s, smax - savg, 0.0)
-    return jnp.concatenate(
-        [_dilate_normalise_u8(shade[i].reshape(size, size, 1), real)
-         for i in range(NUM_PROJECTIONS)], axis=-1)  # fmt: skip
+    return _dilate_normalise_u8(shade.T.reshape(size, size, NUM_PROJECTIONS), _SHADOW_GROUPS,
+                                real)  # fmt: skip
 
 def interleave(point_ch, shadow_ch):
     """(..., 12) point and (..., 3) shadow channels -> GPD's (..., 15): 5 per projection."""
@@ -198,7 +210,7 @@ def interleave(point_ch, shadow_ch):
 
 def cropped_unit(points, mask, rot, sample, bottom, center, geom, real):
     """Unit coordinates (P, 3) of the points and whether each is valid and in the volume."""
-    p = _hand_frame(jnp.asarray(points), rot, sample, real)
+    p = hand_frame(jnp.asarray(points), rot, sample, real)
     return _unit_coords(p, jnp.asarray(mask, bool), bottom, center, geom, real)
 
 def _check_shapes(points, normals, mask, shadow, shadow_mask, rot, sample) -> None:

@@ -22,6 +22,7 @@ from jaxgrasp.grasp.gpd_image import (
     compact_to_volume,
     cropped_unit,
     geometry_dtype,
+    hand_frame,
     grasp_image,
     interleave,
     point_channels,
@@ -61,6 +62,116 @@ def volume_counts(
 
     hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
     return jax.lax.map(one, hands, batch_size=batch_size)
+
+@partial(jax.jit, static_argnames=("geom", "batch_size"))
+def point_counts(points, mask, rots, samples, bottoms, centers, geom=DEFAULT_GEOMETRY,
+                 batch_size: int = 64) -> Int[Array, " g"]:  # fmt: skip
+    """Points inside each grasp's image volume (G,): `volume_counts` without the shadow."""
+    points, rots = jnp.asarray(points), jnp.asarray(rots)
+    real = geometry_dtype(points, rots)
+
+    def one(hand):
+        return jnp.sum(cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)[1],
+                       dtype=jnp.int32)  # fmt: skip
+
+    hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
+    return jax.lax.map(one, hands, batch_size=batch_size)
+
+
+# Shadow points per spatial block (`shadow_blocks`): each hand's shadow channels read only
+# the blocks whose bounding sphere meets its image volume. 64 points of 3 mm voxels make
+# blocks of about 2 cm; a hand's volume then meets a few dozen of a view's hundreds.
+SHADOW_BLOCK = 16
+
+# Cells of the Morton (Z-order) curve the blocks follow: the shadow's voxel size.
+_MORTON_BITS = 10
+
+
+def _morton(cells: np.ndarray) -> np.ndarray:
+    """Z-order key of non-negative integer cells (N, 3) below 2^_MORTON_BITS."""
+    key = np.zeros(len(cells), np.int64)
+    for bit in range(_MORTON_BITS):
+        for axis in range(3):
+            key |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return key
+
+
+def shadow_blocks(shadow, shadow_mask, block: int = SHADOW_BLOCK):
+    """The valid shadow points in blocks along a Z-order curve, for `hand_images`.
+
+    Returns (blocks (B, block, 3) float32, mask (B, block), centres (B, 3), radii (B,)):
+    each block's points lie within its radius of its centre (its bounding box's middle).
+    B = ceil(S / block) + 1 for the padded shadow of S rows, so that shapes follow the
+    shadow's bucket; the unused blocks and the last one are empty (mask False, radius
+    -1: no volume meets them), and the last is what a hand's unused block slots read.
+    The order of the points changes, which the "sum" shadow mean does not see.
+    """
+    sh = np.asarray(shadow, np.float32).reshape(-1, 3)
+    valid = np.asarray(shadow_mask, bool).reshape(-1)
+    pts = sh[valid]
+    nb = -(-len(sh) // block) + 1
+    blocks = np.zeros((nb * block, 3), np.float32)
+    mask = np.zeros(nb * block, bool)
+    if len(pts):
+        lo = pts.min(axis=0)
+        cells = np.clip(np.floor((pts - lo) / SHADOW_VOXEL_SIZE), 0, 2**_MORTON_BITS - 1)
+        pts = pts[np.argsort(_morton(cells.astype(np.int64)), kind="stable")]
+        blocks[: len(pts)], mask[: len(pts)] = pts, True
+    blocks, mask = blocks.reshape(nb, block, 3), mask.reshape(nb, block)
+    big = np.float32(np.finfo(np.float32).max)
+    top = np.where(mask[..., None], blocks, -big).max(axis=1)
+    bot = np.where(mask[..., None], blocks, big).min(axis=1)
+    full = mask.any(axis=1)
+    centres = np.where(full[:, None], (top.astype(np.float64) + bot) / 2, 0.0)
+    dist = np.linalg.norm(blocks - centres[:, None], axis=-1)
+    # 1 um of slack covers the float32 rounding of the hit test's hand frame.
+    radii = np.where(full, np.where(mask, dist, 0).max(axis=1) + 1e-6, -1.0)
+    return blocks, mask, centres.astype(np.float32), radii.astype(np.float32)
+
+
+def _block_hits(centres, radii, hand, geom: ImageGeometry, real):
+    """Which blocks' bounding spheres meet one hand's image volume (conservative: every
+    block holding a point inside the volume is among them)."""
+    rot, sample, bottom, center = hand
+    c = hand_frame(centres, rot, sample, real)
+    depth, width, height = (jnp.asarray(v, real) for v in
+                            (geom.volume_depth, geom.volume_width, geom.volume_height))  # fmt: skip
+    bottom, center = jnp.asarray(bottom, real), jnp.asarray(center, real)
+    lo = jnp.stack([bottom, center - width / 2, -height])
+    hi = jnp.stack([bottom + depth, center + width / 2, height])
+    gap = jnp.maximum(jnp.maximum(lo - c, c - hi), 0)
+    r = radii.astype(real)
+    return (jnp.sum(gap * gap, axis=-1) <= r * r) & (r >= 0)
+
+
+@partial(jax.jit, static_argnames=("geom", "batch_size"))
+def block_counts(centres, radii, rots, samples, bottoms, centers, geom=DEFAULT_GEOMETRY,
+                 batch_size: int = 64) -> Int[Array, " g"]:  # fmt: skip
+    """Shadow blocks (`shadow_blocks`) whose sphere meets each grasp's image volume (G,)."""
+    real = geometry_dtype(jnp.asarray(centres), jnp.asarray(rots))
+
+    def one(hand):
+        return jnp.sum(_block_hits(centres, radii, hand, geom, real), dtype=jnp.int32)
+
+    return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
+
+
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_blocks", "order", "real"))
+def shadow_block_images(blocks, block_mask, centres, radii, rots, samples, bottoms, centers,
+                        geom, batch_size, max_blocks, order, real):  # fmt: skip
+    """The shadow channels ("sum" mean) of each hand from the `max_blocks` blocks its volume
+    meets (the empty last block fills the unused slots): the same bits as from every
+    shadow point, since points outside the volume add nothing and the sum has no order."""
+    empty = blocks.shape[0] - 1
+
+    def one(hand):
+        hit = _block_hits(centres, radii, hand, geom, real)
+        ids = jnp.nonzero(hit, size=max_blocks, fill_value=empty)[0]
+        sh, shm = blocks[ids].reshape(-1, 3), block_mask[ids].reshape(-1)
+        return shadow_channels(sh, shm, hand, geom, real, order, "sum")
+
+    return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
+
 
 @partial(
     jax.jit,
@@ -150,10 +261,11 @@ def shadow_channel_images(shadow, shadow_mask, rots, samples, bottoms, centers, 
 
     return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
 
-def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int) -> Array:
+def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int, step: int = 64,
+                     minimum: int = 256) -> Array:
     """fn(hands_of_chunk, size) over the hands sorted by `counts`, largest first, `chunk`
     at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`,
-    at most `limit`); the outputs back in the hands' order. The last chunk, the one of the
+    with `step` and `minimum`, at most `limit`); the outputs back in the hands' order. The last chunk, the one of the
     fewest points, holds the rest, padded with copies of its last hand to a quarter-octave
     count of hands (at most 19% more)."""
     g = len(counts)
@@ -164,7 +276,7 @@ def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int) -> A
         if len(sel) < chunk:
             n = min(quarter_octave(len(sel), step=16, minimum=16), chunk)
             sel = np.concatenate([sel, np.repeat(sel[-1:], n - len(sel))])
-        size = min(quarter_octave(counts[sel].max(initial=0)), limit)
+        size = min(quarter_octave(counts[sel].max(initial=0), step, minimum), limit)
         outs.append(fn(tuple(h[sel] for h in hands), size))
     return jnp.concatenate(outs)[:g][np.argsort(order)]
 
@@ -175,16 +287,20 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     """`grasp_images`, each image built from the points inside its hand's volume only: the
     same bits.
 
-    `volume_counts` gives the points (and shadow points) each hand's volume holds (one host
-    sync). The point channels and the shadow channels are imaged apart: hands sorted by
-    their count go `chunk` at a time (None: HAND_CHUNK, 512) through a compiled
-    call whose rows are compacted to the chunk's largest count, rounded up by
-    `quarter_octave`. The counts vary about 2x between hands, so a hand with few points no
-    longer pays for the fullest one; and since a compiled call depends only on the cloud's
-    (or shadow's) padded size and one rounded count, a few programs serve any number of
-    hands and views.
+    The point channels and the shadow channels are imaged apart, hands sorted by how much
+    of the cloud (of the shadow) their volume holds, `chunk` at a time (None: HAND_CHUNK,
+    512), each chunk a compiled call sized by its largest count, rounded up by
+    `quarter_octave`: a hand with few points no longer pays for the fullest one, and since
+    a compiled call depends only on the cloud's (the shadow's) padded size and one rounded
+    count, a few programs serve any number of hands and views.
+    Points: `point_counts` gives each volume's count (one host sync), and each hand's rows
+    are compacted in their order to those inside its volume. Shadow, "sum" mean: the shadow
+    goes into spatial blocks once (`shadow_blocks`) and each hand reads only the blocks its
+    volume meets (`block_counts`, `shadow_block_images`), since the sum needs no order; a
+    view's shadow has tens of thousands of points and a hand's volume holds a few percent
+    of them. "running" mean: compacted in order, like the points (`volume_counts`).
     batch_size: hands per lax.map step inside a chunk (memory: about 40 B per point per
-    hand); None: the whole chunk in one vmap, the volume counts a chunk at a time too.
+    hand); None: the whole chunk in one vmap, the counts a chunk at a time too.
     """
     if shadow_mean not in SHADOW_MEANS:
         raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
@@ -193,23 +309,38 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     g, size = int(hands[0].shape[0]), geom.image_size
     chunk = max(1, int(HAND_CHUNK if chunk is None else chunk))  # fewer hands: one padded chunk
     count_batch = 64 if batch_size is not None else max(min(g, chunk), 1)
-    n_pts, n_sh = (np.asarray(c) for c in volume_counts(points, mask, shadow, shadow_mask, *hands,
-                                                        batch_size=count_batch))  # fmt: skip
+    pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
+    real = geometry_dtype(pts, hands[0])  # one for both halves, as `grasp_image` has
+    if shadow_mean == "sum":
+        blocks = tuple(jnp.asarray(b) for b in shadow_blocks(shadow, shadow_mask, SHADOW_BLOCK))
+        n_sh = block_counts(*blocks[2:], *hands, geom, batch_size=count_batch)
+        n_pts = point_counts(pts, msk, *hands, geom, batch_size=count_batch)
+    else:
+        n_pts, n_sh = volume_counts(pts, msk, shadow, shadow_mask, *hands, geom,
+                                    batch_size=count_batch)  # fmt: skip
+    n_pts, n_sh = np.asarray(n_pts), np.asarray(n_sh)
     if g == 0:
         return jnp.zeros((0, size, size, 5 * NUM_PROJECTIONS), jnp.uint8)
     batch = min(chunk, g) if batch_size is None else min(batch_size, chunk, g)
-    pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
-    sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
-    real = geometry_dtype(pts, hands[0])  # one for both halves, as `grasp_image` has
 
     def point_ch(h, n):
         return point_channel_images(pts, nrm, msk, *h, geom, batch, n, order, real)
 
-    def shadow_ch(h, n):
-        return shadow_channel_images(sh, shm, *h, geom, batch, n, order, shadow_mean, real)
-
     point_part = by_volume_chunks(point_ch, n_pts, hands, chunk, np.shape(points)[0])
-    shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0])
+    if shadow_mean == "sum":
+        def shadow_ch(h, n):
+            return shadow_block_images(*blocks, *h, geom, batch, n, order, real)
+
+        limit = blocks[0].shape[0] - 1
+        shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, max(limit, 1), step=4,
+                                       minimum=4)  # fmt: skip
+    else:
+        sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
+
+        def shadow_ch(h, n):
+            return shadow_channel_images(sh, shm, *h, geom, batch, n, order, shadow_mean, real)
+
+        shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0])
     return interleave(point_part, shadow_part)
 
 def gpd_shadow(

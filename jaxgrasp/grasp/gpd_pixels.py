@@ -215,18 +215,24 @@ def accumulate(abs_n, dep_p, seg_p, real, order: str):
 
 SHADOW_MEANS = ("sum", "running")
 
+# The shadow's "sum" mean adds depths as integers of 2^-24 (u in (0, 1) inside the volume),
+# split in two int32 halves of 12 bits so that thousands of points cannot overflow: integer
+# sums are exact, so the mean is the same bits whatever order the points come in.
+_FIXED_BITS, _HALF_BITS = 24, 12
+
+
 def shadow_means(u, inside, size: int, real, shadow_mean: str, order: str):
     """Mean shadow depth per pixel (3, NPIX) float32 and the pixel counts (3, NPIX).
 
     "running": GPD's createShadowImage loop, avg += (d - avg) / count per point in its order
     (float64 arithmetic, float32 storage), evaluated like the points' loops. "sum": the sum
-    of the pixel's depths over its count, one scatter-add and no sort. The two differ by
-    float32 rounding (~1e-7 relative), which moves a uint8 shadow value by 1 only where it
-    lies that close to a rounding edge; GPD's own shadow points carry a fresh random jitter
-    in every run (`gpd_shadow`), far larger than that; on GPD's two test scenes the images
-    are the same bits either way. Single views have thousands of shadow points per hand
-    (a mug view: 1000 on average, 6700 at most), so "sum" is the default: the images of
-    that view's 2048 hands took 1.9 s instead of 2.9 s on a 2-core CPU.
+    of the pixel's depths over its count, exact in fixed point (2^-24) and independent of the
+    points' order, by scatter-adds and no sort. The two differ by float32 rounding (~1e-7
+    relative), which moves a uint8 shadow value by 1 only where it lies that close to a
+    rounding edge; GPD's own shadow points carry a fresh random jitter in every run
+    (`gpd_shadow`), far larger than that. Single views have thousands of shadow points per
+    hand (a mug view: 1000 on average, 6700 at most), so "sum" is the default: it needs no
+    order, so `hand_images` can take each hand's shadow points from spatial blocks.
     """
     npix = size * size
     if shadow_mean == "running":
@@ -236,11 +242,21 @@ def shadow_means(u, inside, size: int, real, shadow_mean: str, order: str):
         zeros = jnp.zeros((NUM_PROJECTIONS, npix), jnp.float32)
         return _scan(order)(step, take(dep, seg[0]), seg, zeros), seg[2]
     dep, flat = _projected(u, inside, size, real)
-    scatter = jax.vmap(lambda f, v: jnp.zeros((npix + 1,), v.dtype).at[f].add(v)[:npix])
-    counts = scatter(flat, jnp.ones_like(flat))
-    sums = scatter(flat, dep)
+    # One flat index over the 3 projections (each with its cropped slot npix), scalar adds.
+    idx = (flat + jnp.arange(NUM_PROJECTIONS, dtype=jnp.int32)[:, None] * (npix + 1)).ravel()
+    fixed = jnp.round(jnp.clip(dep, 0, 1) * (2**_FIXED_BITS)).astype(jnp.int32).ravel()
+    bins = jnp.zeros((NUM_PROJECTIONS * (npix + 1),), jnp.int32)
+
+    def scatter(v):
+        return bins.at[idx].add(v).reshape(NUM_PROJECTIONS, npix + 1)[:, :npix]
+
+    counts = scatter(jnp.ones_like(idx))
+    hi = scatter(fixed >> _HALF_BITS).astype(real)
+    lo = scatter(fixed & (2**_HALF_BITS - 1)).astype(real)
+    sums = (hi * (2**_HALF_BITS) + lo) * (2.0**-_FIXED_BITS)
     mean = sums / jnp.maximum(counts, 1).astype(real)
     return jnp.where(counts > 0, mean, 0).astype(jnp.float32), counts
+
 
 # "pixels": pixels in parallel, each loop step on the pixels that still have points
 # (`_cascade_scan`: for GPUs); "pixels-dense": every pixel at every step (`_per_pixel_scan`,
