@@ -27,6 +27,10 @@ Compile time = first call minus the median of the next --repeats calls (trace + 
 every shape the call meets); run time = that median, each call ended by block_until_ready.
 On a shared CPU each row first waits (up to --max-wait-s) until other jobs use at most
 --max-busy of the CPUs; the largest share seen is printed.
+Each group of rows (a scorer's whole stage and scoring; normals and candidates; each image
+batch; Algorithm 1; the profiles) runs in its own process and prints its rows as they
+finish; a group still running after --row-budget-s (compile included) is cut off and says
+so, so that one slow configuration never hides the rest.
 Targets (issue brief): whole stage < 50 ms on an H100, Algorithm 1 for 15 grasps < 1 ms; "met"
 is left blank where the target is for another device.
 """
@@ -36,8 +40,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import json
 import os
+import selectors
 import statistics
+import subprocess
+import sys
 import time
 from functools import partial
 
@@ -119,32 +127,41 @@ def random_grasps(points, g: int, seed: int):
     return scores, contact_points(T, widths, ROBOTIQ_2F85)
 
 
-def stage_rows(points, std, scorers, config, timer, seed):
-    """Rows (name, G, compile s, run s, note): the whole stage per scorer, timed first from
-    cold (the first one compiles normals and candidates too), then its parts; and the loaded
-    scorers, normals and candidates those parts used."""
+def whole_rows(points, std, scorer, config, timer, seed):
+    """Rows (name, G, compile s, run s, note) of one scorer: its whole stage, timed first
+    from cold (so its compile includes normals and candidates), then its scoring call alone
+    on the same candidates."""
+    try:
+        model = load_scorer(scorer)
+    except InputError as e:
+        return [(f"{scorer}: skipped", None, float("nan"), float("nan"), str(e))]
+    whole = partial(detect_grasps, points, std, DetectConfig(scorer=scorer, candidates=config),
+                    key=seed, scorer_model=model)  # fmt: skip
+    times, result = timer(whole)
+    note = f"{result.num_valid} valid candidates scored, top {len(result)} rescored"
+    rows = [(f"**whole stage ({scorer})**", DEFAULT_NUM, *times, note)]
+    normals, cands, k_score = stage_inputs(points, config, seed)
+    score = partial(score_candidates, scorer, model, points, normals, cands, k_score)
+    rows.append((f"scoring ({scorer})", result.num_valid, *timer(score)[0],
+                 "all valid candidates"))  # fmt: skip
+    return rows
+
+
+def stage_inputs(points, config, seed):
+    """Normals, candidates and the scoring key, as `detect_grasps` makes them."""
     k_cand, k_score = jax.random.split(jax.random.key(seed))  # as detect_grasps splits seed
-    rows, models, n_valid = [], {}, 0
-    for scorer in scorers:
-        try:
-            models[scorer] = load_scorer(scorer)
-        except InputError as e:
-            rows.append((f"{scorer}: skipped", None, float("nan"), float("nan"), str(e)))
-            continue
-        whole = partial(detect_grasps, points, std, DetectConfig(scorer=scorer, candidates=config),
-                        key=seed, scorer_model=models[scorer])  # fmt: skip
-        times, result = timer(whole)
-        n_valid = result.num_valid
-        note = f"{n_valid} valid candidates scored, top {len(result)} rescored"
-        rows.append((f"**whole stage ({scorer})**", DEFAULT_NUM, *times, note))
+    normals = estimate_cloud_normals(points, k=config.normals_k)
+    return normals, grasp_candidates(points, normals, key=k_cand, config=config), k_score
+
+
+def parts_rows(points, config, timer, seed):
+    """Rows of normals and candidates, each timed alone."""
+    k_cand = jax.random.split(jax.random.key(seed))[0]
     times, normals = timer(partial(estimate_cloud_normals, points, k=config.normals_k))
-    rows.append(("normals", None, *times, f"k = {config.normals_k}"))
-    times, cands = timer(partial(grasp_candidates, points, normals, key=k_cand, config=config))
+    rows = [("normals", None, *times, f"k = {config.normals_k}")]
+    times, _ = timer(partial(grasp_candidates, points, normals, key=k_cand, config=config))
     rows.append(("candidates", None, *times, f"{config.num_samples} samples"))
-    for scorer, model in models.items():
-        score = partial(score_candidates, scorer, model, points, normals, cands, k_score)
-        rows.append((f"scoring ({scorer})", n_valid, *timer(score)[0], "all valid candidates"))
-    return rows, models, normals, cands
+    return rows
 
 
 def image_batch_rows(points, std, batches, config, timer, seed):
@@ -240,6 +257,75 @@ def _yes(ok: bool) -> str:
     return "yes" if ok else "**no**"
 
 
+def groups(a) -> list[str]:
+    """The row groups of a run, each measured in its own process."""
+    out = [f"whole:{scorer}" for scorer in a.scorers] + ["parts"]
+    out += [f"batch:{b}" for b in a.image_batch] + ["rescore"]
+    return out + (["profile"] if a.profile else [])
+
+
+def run_group(group: str, a) -> None:
+    """Measure one group and print each row as a JSON line as soon as it is timed."""
+    points, std = (jnp.asarray(x) for x in make_cloud(a.object, a.points, a.seed))
+    config = dataclasses.replace(DETECTION_CANDIDATES, num_samples=a.samples)
+    dev = jax.devices()[0]
+    # Other jobs on a shared CPU skew CPU timings; on an accelerator only measure them.
+    timer = Timer(a.repeats, a.max_busy, a.max_wait_s if dev.platform == "cpu" else 0.0)
+
+    def emit(rows=(), text=None):
+        for row in rows:
+            print(json.dumps({"row": row, "device": dev.device_kind, "platform": dev.platform,
+                              "busy": max(timer.busy, default=0.0)}), flush=True)  # fmt: skip
+        if text:
+            print(json.dumps({"text": text}), flush=True)
+
+    kind, _, arg = group.partition(":")
+    if kind == "whole":
+        emit(whole_rows(points, std, arg, config, timer, a.seed))
+    elif kind == "parts":
+        emit(parts_rows(points, config, timer, a.seed))
+    elif kind == "batch":
+        emit(image_batch_rows(points, std, [int(arg)], config, timer, a.seed))
+    elif kind == "rescore":
+        for g in a.grasps:
+            emit(rescore_rows(points, std, [g], timer, a.seed))
+    elif kind == "profile":
+        normals, cands, _ = stage_inputs(points, config, a.seed)
+        models = {}
+        for scorer in a.scorers:
+            try:
+                models[scorer] = load_scorer(scorer)
+            except InputError:
+                continue
+        if "gpd" in models:
+            emit(gpd_parts_rows(points, normals, cands, models["gpd"], timer, a.seed))
+        emit(text=profile_text(points, normals, cands, models, a.seed))
+
+
+def stream_group(group: str, argv: list[str], budget_s: float):
+    """Run one group's process; yield its JSON lines as they come, then None if it was cut
+    off after budget_s (or {"failed": exit code})."""
+    cmd = [sys.executable, __file__, *argv, "--group", group]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=os.environ)
+    deadline = time.monotonic() + budget_s
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not sel.select(timeout=left):
+                proc.kill()
+                proc.wait()
+                yield None
+                return
+            line = proc.stdout.readline()
+            if not line:
+                break
+            if line.startswith("{"):
+                yield json.loads(line)
+    if proc.wait():
+        yield {"failed": proc.returncode}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--object", default="mug", help="built-in object to sample (default mug)")
@@ -251,55 +337,55 @@ def main() -> None:
     p.add_argument("--scorers", nargs="+", default=["gpd", "pointnet"],
                    choices=["antipodal", "gpd", "pointnet"])  # fmt: skip
     p.add_argument("--repeats", type=int, default=10, help="timed calls after the first")
-    p.add_argument(
-        "--max-busy",
-        type=float,
-        default=0.1,
-        help="before each row wait until other jobs use at most this share of the CPUs",
-    )
-    p.add_argument(
-        "--max-wait-s",
-        type=float,
-        default=120.0,
-        help="longest wait for that before timing anyway, on a CPU (default 120)",
-    )
+    p.add_argument("--max-busy", type=float, default=0.1,
+                   help="before each row wait until other jobs use at most this share of the "
+                   "CPUs")  # fmt: skip
+    p.add_argument("--max-wait-s", type=float, default=120.0,
+                   help="longest wait for that before timing anyway, on a CPU (default 120)")
     p.add_argument("--image-batch", type=int, nargs="*", default=[],
                    help="the gpd stage again with these image batches (0: a chunk)")  # fmt: skip
     p.add_argument("--profile", action="store_true",
                    help="device profiles of the scoring calls and GPD's image parts")  # fmt: skip
+    p.add_argument("--row-budget-s", type=float, default=120.0,
+                   help="cut a group of rows off after this long, compile included "
+                   "(default 120)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--group", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.repeats < 1 or a.points < 16 or a.samples < 1 or min(a.grasps) < 1:
         p.error("--repeats, --samples and --grasps must be >= 1, --points >= 16")
-    points, std = (jnp.asarray(x) for x in make_cloud(a.object, a.points, a.seed))
-    config = dataclasses.replace(DETECTION_CANDIDATES, num_samples=a.samples)
-    dev = jax.devices()[0]
-    # Other jobs on a shared CPU skew CPU timings; on an accelerator only measure them.
-    timer = Timer(a.repeats, a.max_busy, a.max_wait_s if dev.platform == "cpu" else 0.0)
+    if a.group:
+        run_group(a.group, a)
+        return
+    argv = [x for x in sys.argv[1:]]
     load = os.getloadavg()
-    rows, models, normals, cands = stage_rows(points, std, a.scorers, config, timer, a.seed)
-    if a.image_batch:
-        rows += image_batch_rows(points, std, a.image_batch, config, timer, a.seed)
-    rows += rescore_rows(points, std, a.grasps, timer, a.seed)
-    extra = ""
-    if a.profile:
-        if "gpd" in models:
-            rows += gpd_parts_rows(points, normals, cands, models["gpd"], timer, a.seed)
-        extra = profile_text(points, normals, cands, models, a.seed)
-    busy_after = cpu_busy()
-    print(f"grasp stage on `{a.object}`, {a.points} points; {dev.platform}: {dev.device_kind}; "
-          f"JAX {jax.__version__}; {datetime.date.today().isoformat()}; median of {a.repeats} "
-          f"calls; {os.cpu_count()} CPUs busy with other jobs before each row: max "
-          f"{max(timer.busy):.0%}, after the run {busy_after:.0%}; load average before "
-          f"{load[0]:.2f} / {load[1]:.2f} (1 / 5 min)\n")  # fmt: skip
+    print(f"grasp stage on `{a.object}`, {a.points} points; JAX {jax.__version__}; "
+          f"{datetime.date.today().isoformat()}; median of {a.repeats} calls; {os.cpu_count()} "
+          f"CPUs, load average before {load[0]:.2f} / {load[1]:.2f} (1 / 5 min); each group of "
+          f"rows in its own process, cut off after {a.row_budget_s:g} s\n")  # fmt: skip
     print("| what | device | grasps | compile (s) | run (ms) | target | met | note |")
-    print("|---|---|---:|---:|---:|---|---|---|")
-    for name, g, comp, run, note in rows:
-        target, met = _target(name, g, run, dev.device_kind)
-        print(f"| {name} | {dev.device_kind} | {'' if g is None else g} | {comp:.2f} "
-              f"| {run * 1e3:.3f} | {target} | {met} | {note} |")  # fmt: skip
-    if extra:
-        print(extra)
+    print("|---|---|---:|---:|---:|---|---|---|", flush=True)
+    texts, busy, failed = [], [], 0
+    for group in groups(a):
+        for msg in stream_group(group, argv, a.row_budget_s):
+            if msg is None or "failed" in msg:
+                why = (f"cut off after {a.row_budget_s:g} s (--row-budget-s)" if msg is None
+                       else f"failed (exit {msg['failed']})")  # fmt: skip
+                print(f"| {group}: {why} | | | | | | | |", flush=True)
+                failed += 1
+            elif "text" in msg:
+                texts.append(msg["text"])
+            else:
+                name, g, comp, run, note = msg["row"]
+                busy.append(msg["busy"])
+                target, met = _target(name, g, run, msg["device"])
+                print(f"| {name} | {msg['device']} | {'' if g is None else g} | {comp:.2f} "
+                      f"| {run * 1e3:.3f} | {target} | {met} | {note} |", flush=True)  # fmt: skip
+    print(f"\nCPUs busy with other jobs before each row: max {max(busy, default=0.0):.0%}, "
+          f"after the run {cpu_busy():.0%}")  # fmt: skip
+    for text in texts:
+        print(text)
+    sys.exit(1 if failed else 0)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,10 @@
 
   python bench/mc_dropout.py --presets paper small --dtypes float32 bfloat16 --passes 60
 
-Each (preset, dtype) runs in its own process so that its peak device memory is its own.
+Each (preset, dtype) runs in its own process so that its peak device memory is its own, and
+prints its row as it finishes; a row that takes longer than --row-budget-s (compile included)
+is cut off and printed as such, so one slow configuration never hides the rest (the default
+table, 4 rows, then ends within 5 minutes).
 --breakdown also times the encoder (FPS, grouping, DGCNN: once per cloud) and the vmapped
 decoder passes alone, each in its own jitted call. --profile prints a device profile of the
 vmapped call (bench/devprof.py: its kernels by name, microseconds per call) after the table.
@@ -145,6 +148,8 @@ def main() -> None:
                    help="also time the vmapped call with FPS as the XLA scan instead of "
                         "the GPU's Pallas kernel, and FPS to the first proxies alone both "
                         "ways")  # fmt: skip
+    p.add_argument("--row-budget-s", type=float, default=75.0,
+                   help="cut a row off after this long, compile included (default 75)")  # fmt: skip
     p.add_argument("--one", nargs=2, metavar=("PRESET", "DTYPE"), help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.one:
@@ -162,7 +167,15 @@ def main() -> None:
                    "--repeats", str(a.repeats)]  # fmt: skip
             cmd += ["--breakdown"] * a.breakdown + ["--profile"] * a.profile
             cmd += ["--compare-fps"] * a.compare_fps
-            out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
+            try:
+                out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ,
+                                     timeout=a.row_budget_s)  # fmt: skip
+            except subprocess.TimeoutExpired as e:
+                done = (e.stderr or b"").decode(errors="replace").strip().splitlines()
+                print(f"| {preset} | {dtype} | cut off after {a.row_budget_s:g} s (--row-budget-s)"
+                      f"{'; last: ' + done[-1] if done else ''} |", flush=True)  # fmt: skip
+                failed += 1
+                continue
             if out.returncode:
                 print(out.stderr[-3000:], file=sys.stderr)
                 failed += 1
