@@ -22,8 +22,8 @@ from jaxgrasp.grasp.gpd_image import (
     compact_to_volume,
     cropped_unit,
     geometry_dtype,
-    hand_frame,
     grasp_image,
+    hand_frame,
     interleave,
     point_channels,
     shadow_channels,
@@ -264,10 +264,10 @@ def shadow_channel_images(shadow, shadow_mask, rots, samples, bottoms, centers, 
 def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int, step: int = 64,
                      minimum: int = 256) -> Array:
     """fn(hands_of_chunk, size) over the hands sorted by `counts`, largest first, `chunk`
-    at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`,
-    with `step` and `minimum`, at most `limit`); the outputs back in the hands' order. The last chunk, the one of the
-    fewest points, holds the rest, padded with copies of its last hand to a quarter-octave
-    count of hands (at most 19% more)."""
+    at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`
+    with `step` and `minimum`, at most `limit`); the outputs back in the hands' order. The
+    last chunk, the one of the fewest points, holds the rest, padded with copies of its last
+    hand to a quarter-octave count of hands (at most 19% more)."""
     g = len(counts)
     order = np.argsort(-np.asarray(counts, np.int64), kind="stable")
     outs = []
@@ -343,6 +343,23 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
         shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0])
     return interleave(point_part, shadow_part)
 
+def _unique_rows(v: np.ndarray, counts: bool = False):
+    """np.unique(v, axis=0) of integer rows (N, 3), the same rows in the same (lexicographic)
+    order, through one int64 key per row: several times faster than a structured sort."""
+    if len(v) == 0:
+        return (v, np.zeros(0, np.int64)) if counts else v
+    lo = v.min(axis=0)
+    span = v.max(axis=0) - lo + 1
+    if np.prod(span.astype(float)) >= 2.0**62:  # too wide to pack: numpy's own
+        return np.unique(v, axis=0, return_counts=counts)
+    d = v - lo
+    key = (d[:, 0] * span[1] + d[:, 1]) * span[2] + d[:, 2]
+    out = np.unique(key, return_counts=counts)
+    key, n = out if counts else (out, None)
+    rows = np.stack([key // (span[1] * span[2]), key // span[2] % span[1], key % span[2]], 1)
+    return (rows + lo, n) if counts else rows + lo
+
+
 def gpd_shadow(
     points: Float[ArrayLike, "p 3"],
     cameras: Float[ArrayLike, "c 3"],
@@ -380,11 +397,11 @@ def gpd_shadow(
             t = rng.integers(0, 32768, size=(len(pts), n)) / 32767.0
         ray = pts[:, None, :] + t[..., None] * vec
         vox = np.trunc(ray * (1.0 / SHADOW_VOXEL_SIZE)).astype(np.int64).reshape(-1, 3)
-        vox = np.unique(vox, axis=0)
+        vox = _unique_rows(vox)
         if voxels is None:
             voxels = vox
         else:
-            both, seen = np.unique(np.concatenate([voxels, vox]), axis=0, return_counts=True)
+            both, seen = _unique_rows(np.concatenate([voxels, vox]), counts=True)
             voxels = both[seen == 2]
     out = voxels.astype(np.float64) * SHADOW_VOXEL_SIZE
     if not deterministic:
