@@ -22,7 +22,7 @@ Rows:
                 has no camera, so no shadow channels).
   --image-batch N...  the gpd whole stage again with N grasp images per lax.map step (0: a
                 whole chunk in one vmap; CandidateConfig.image_batch) instead of the
-                backend's default (`scorers.GPD_IMAGE_BATCH`: CPU 32, else a whole chunk).
+                backend's default (`scorers.GPD_IMAGE_BATCH`: CPU 16, else a whole chunk).
 Compile time = first call minus the median of the next --repeats calls (trace + XLA compile of
 every shape the call meets); run time = that median, each call ended by block_until_ready.
 On a shared CPU each row first waits (up to --max-wait-s) until other jobs use at most

@@ -104,7 +104,6 @@ from jaxgrasp.grasp.gpd_net import gpd_score
 from jaxgrasp.grasp.gripper import GPD_2F85_REFERENCE, ROBOTIQ_2F85, HandGeometry
 from jaxgrasp.grasp.scorers import gpd_hand_images, load_scorer
 
-IMAGE_BATCH = 32  # grasp images per lax.map step, as the detector
 TARGET_STAGE, TARGET_TOTAL, TARGET_FOUND = 1.0, 2.0, 0.80  # GPD / ours; found share
 
 
@@ -154,7 +153,7 @@ def time_stages(points, camera, full, samples, key, model, args) -> dict:
     mask = np.ones(len(points), bool)
     shadow_from = None if full else camera  # GPD takes no shadow of a complete cloud
     out["images"], imgs = t(lambda: gpd_hand_images(points, normals, mask, shadow_from, key,
-                                                    hands, IMAGE_BATCH))  # fmt: skip
+                                                    hands, "auto"))  # as the detector  # fmt: skip
     out["classification"] = t(lambda: gpd_score(model, imgs))[0]
     out["num_images"] = int(len(idx))
     return {**out, "busy": busy}

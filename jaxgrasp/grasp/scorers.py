@@ -62,11 +62,14 @@ POINTNET_FILTER = "pointnet_points"  # filters key: too few points for PointNetG
 _CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 # GPD grasp images per lax.map step by JAX backend (CandidateConfig.image_batch "auto"); a
 # backend not listed images each chunk of `gpd_images.HAND_CHUNK` hands in one vmap. On a CPU
-# wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with 128 or 512); on a
+# wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with 128 or 512), and 16
+# took 5-10% less than 32 on four of GPD's views (2-core CPU, 2026-12-24, best of 5 each,
+# interleaved: baseball 2.82 / 3.05 s, gelatin box 2.25 / 2.50, clamp 2.04 / 2.16, chips can
+# 3.37 / 3.62; 8 was level with 16); on a
 # GPU each step is a loop of small kernels, so fewer, wider steps should launch fewer kernels
 # for the same work (reasoned, not yet timed: bench/grasp.py --image-batch 32 compares). The
 # images are the same bits at any batch.
-GPD_IMAGE_BATCH = MappingProxyType({"cpu": 32})
+GPD_IMAGE_BATCH = MappingProxyType({"cpu": 16})
 
 
 @dataclasses.dataclass(frozen=True)
