@@ -174,7 +174,7 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     for chunk in (1, 2, None):
         chunked = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk)
         np.testing.assert_array_equal(np.asarray(chunked), batch)
-    # A whole chunk in one vmap, as accelerators run it (pipeline.GPD_IMAGE_BATCH), in the
+    # A whole chunk in one vmap, as accelerators run it (scorers.GPD_IMAGE_BATCH), in the
     # per-pixel order they use: the same bits.
     for chunk in (2, None):
         wide = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk, batch_size=None,

@@ -82,7 +82,7 @@ class CandidateConfig:
     max_neighbors: int | None = None  # hand-search points per sample; None = all N (exact)
     sample_batch: int | None = 64  # samples per lax.map step (bounds memory); None = all at once
     # GPD grasp images per lax.map step (scorer "gpd"; ~40 B x points x batch of memory);
-    # None: a whole chunk of hands in one vmap; "auto": the backend's (pipeline.GPD_IMAGE_BATCH)
+    # None: a whole chunk of hands in one vmap; "auto": the backend's (scorers.GPD_IMAGE_BATCH)
     image_batch: int | None | str = "auto"
 
     def __post_init__(self):
