@@ -79,8 +79,11 @@ def point_counts(points, mask, rots, samples, bottoms, centers, geom=DEFAULT_GEO
 
 
 # Shadow points per spatial block (`shadow_blocks`): each hand's shadow channels read only
-# the blocks whose bounding sphere meets its image volume. 64 points of 3 mm voxels make
-# blocks of about 2 cm; a hand's volume then meets a few dozen of a view's hundreds.
+# the blocks whose bounding sphere meets its image volume: on the baseball view at 500
+# samples 408 of 897 blocks on average (6500 of its 13 700 shadow points, 3900 of them inside
+# the volume), on the clamp view at 30 samples at most 554 of 1985. 16 points per block was
+# at least as fast as 32, 64 or 128 on the chips can and baseball views (2-core CPU,
+# 2026-12-24).
 SHADOW_BLOCK = 16
 
 # Cells of the Morton (Z-order) curve the blocks follow: the shadow's voxel size.
