@@ -34,7 +34,7 @@ from flax import nnx
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.antipodal import antipodal_quality_poses
 from jaxgrasp.grasp.buckets import MIN_BUCKET, bucket
-from jaxgrasp.grasp.gpd_images import gpd_shadow, hand_images
+from jaxgrasp.grasp.gpd_images import gpd_shadow, grasp_images, hand_images, point_counts
 from jaxgrasp.grasp.gpd_net import GPDLeNet, gpd_score, load_dense_weights, load_gpd_conv_weights
 from jaxgrasp.grasp.gripper import closing_region
 from jaxgrasp.grasp.pointnet import (
@@ -79,7 +79,8 @@ class ScoreInputs:
     points (N, 3), normals (N, 3) and mask (N,) (False: padding); cands: the Candidates;
     idx (K,) the candidate slots to score (padded, `buckets.pad_indices`) and real (K,)
     which of them are real; camera (3,) or None; key: for the scorer's own draws;
-    image_batch: `CandidateConfig.image_batch`.
+    image_batch: `CandidateConfig.image_batch`. max_image_points: for a scorer's `traced`
+    function (gpd: each image's points compacted to this many, None: the whole cloud).
     """
 
     points: jax.Array
@@ -91,6 +92,7 @@ class ScoreInputs:
     camera: np.ndarray | None
     key: jax.Array
     image_batch: int | None | str
+    max_image_points: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +116,14 @@ class Scorer:
     rejects: str | None = None
     weights_kind: str = "weights"
     w_u_rule: float | None = None
+    traced: Callable | None = None
+
+    def score_traced(self, model, inputs: ScoreInputs):
+        """(scores (K,), scored (K,), overflow ()) inside jit: `traced`, else `score`."""
+        if self.traced is not None:
+            return self.traced(model, inputs)
+        s, ok = self.score(model, inputs)
+        return s, ok, jnp.zeros((), jnp.int32)
 
 
 _REGISTRY: dict[str, Scorer] = {}
@@ -223,6 +233,24 @@ def _score_gpd(model, x: ScoreInputs):
     return gpd_score(model, images), x.real
 
 
+def _score_gpd_traced(model, x: ScoreInputs):
+    """`_score_gpd` inside jit, for a complete cloud (no camera, so no shadow): each hand's
+    image from its volume's points compacted to x.max_image_points (the same bits unless a
+    volume holds more; those hands are counted)."""
+    c, i = x.cands, x.idx
+    hands = (c.rotations[i], c.samples[i], c.bottoms[i], c.centers[i])
+    shadow, shadow_mask = gpd_shadow_points(None, None, None)
+    images = grasp_images(x.points, x.normals, x.mask, shadow, shadow_mask, *hands,
+                          batch_size=resolve_image_batch(x.image_batch),
+                          max_points=x.max_image_points)  # fmt: skip
+    logits = model(images)
+    overflow = jnp.zeros((), jnp.int32)
+    if x.max_image_points is not None:
+        counts = point_counts(x.points, x.mask, *hands)
+        overflow = jnp.sum(x.real & (counts > x.max_image_points), dtype=jnp.int32)
+    return logits[:, 1] - logits[:, 0], x.real, overflow
+
+
 def _load_gpd(path: Path) -> GPDLeNet:
     model = GPDLeNet(nnx.Rngs(0))
     load_gpd_conv_weights(model)  # GPD's conv1/conv2 (and its ip1 bias / ip2, replaced next)
@@ -246,7 +274,7 @@ register_scorer(Scorer("antipodal", _score_antipodal, W_U_PROB))
 register_scorer(Scorer("gpd", _score_gpd, W_U_GPD, load=_load_gpd,
                        weights=_CHECKPOINTS / "grasp_gpd" / "dense.npz",  # save_dense_weights
                        model_type=GPDLeNet, weights_kind="dense (ip1/ip2) weights",
-                       w_u_rule=W_U_RULE_GPD))  # fmt: skip
+                       w_u_rule=W_U_RULE_GPD, traced=_score_gpd_traced))  # fmt: skip
 register_scorer(Scorer("pointnet", _score_pointnet, W_U_PROB, load=load_weights,
                        weights=_CHECKPOINTS / "grasp_pointnet" / "weights.npz",  # save_weights
                        model_type=PointNetGPD, rejects=POINTNET_FILTER,
