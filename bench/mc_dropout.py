@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from functools import partial
+
+from rows import run_row  # bench/rows.py
 
 
 def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = False,
@@ -167,20 +167,10 @@ def main() -> None:
                    "--repeats", str(a.repeats)]  # fmt: skip
             cmd += ["--breakdown"] * a.breakdown + ["--profile"] * a.profile
             cmd += ["--compare-fps"] * a.compare_fps
-            try:
-                out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ,
-                                     timeout=a.row_budget_s)  # fmt: skip
-            except subprocess.TimeoutExpired as e:
-                done = (e.stderr or b"").decode(errors="replace").strip().splitlines()
-                print(f"| {preset} | {dtype} | cut off after {a.row_budget_s:g} s (--row-budget-s)"
-                      f"{'; last: ' + done[-1] if done else ''} |", flush=True)  # fmt: skip
+            r = run_row(cmd, a.row_budget_s, f"{preset} | {dtype}")
+            if r is None:
                 failed += 1
                 continue
-            if out.returncode:
-                print(out.stderr[-3000:], file=sys.stderr)
-                failed += 1
-                continue
-            r = json.loads(out.stdout.strip().splitlines()[-1])
             print(f"| {r['preset']} | {r['dtype']} | {r['device']} | {r['params_M']:.2f} "
                   f"| {r['compile_vmapped_s']:.1f} | {r['vmapped_ms']:.2f} "
                   f"| {r['sequential_ms']:.1f} | {r['sequential_ms'] / r['vmapped_ms']:.1f}x "

@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
+
+from rows import run_row  # bench/rows.py
 
 TARGET_MS, TARGET_DEVICE = 60.0, "H100"
 
@@ -115,20 +115,10 @@ def main() -> None:
                str(a.seed), "--passes", str(a.passes), "--repeats", str(a.repeats)]  # fmt: skip
         cmd += ["--checkpoint", a.checkpoint] * bool(a.checkpoint)
         cmd += ["--preset", a.preset] * bool(a.preset)
-        try:
-            out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ,
-                                 timeout=a.row_budget_s)  # fmt: skip
-        except subprocess.TimeoutExpired as e:
-            done = (e.stderr or b"").decode(errors="replace").strip().splitlines()
-            print(f"| {scorer} | cut off after {a.row_budget_s:g} s (--row-budget-s)"
-                  f"{'; last: ' + done[-1] if done else ''} |", flush=True)  # fmt: skip
+        r = run_row(cmd, a.row_budget_s, scorer)
+        if r is None:
             failed += 1
             continue
-        if out.returncode:
-            print(out.stderr[-3000:], file=sys.stderr)
-            failed += 1
-            continue
-        r = json.loads(out.stdout.strip().splitlines()[-1])
         cut = ", ".join(f"{n} {v}" for n, v in r["truncated"].items() if v) or "none"
         met = ""
         if TARGET_DEVICE in r["device"]:
