@@ -39,20 +39,24 @@ from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxgrasp.errors import InputError
-from jaxgrasp.grasp.buckets import bucket
-from jaxgrasp.grasp.candidates import MIN_POINTS, estimate_cloud_normals, generate_candidates
-from jaxgrasp.grasp.detect import (
-    TABLE_FILTER,
-    GraspResult,
-    _above_plane,
-    hand_box_corners,
+from jaxgrasp.grasp.buckets import pad_cloud
+from jaxgrasp.grasp.candidates import (
+    MIN_POINTS,
+    estimate_cloud_normals,
+    generate_candidates,
+    removal_message,
 )
-from jaxgrasp.grasp.gripper import contact_points
-from jaxgrasp.grasp.rescore import rescore_arrays
+from jaxgrasp.grasp.detect import GraspResult, _select_rescore, as_key, support_filter
 from jaxgrasp.grasp.robust import RobustResult, robust_score, support_quality
 from jaxgrasp.grasp.scorers import ScoreInputs, get_scorer, load_scorer
 from jaxgrasp.models import CompletionResult
-from jaxgrasp.models.inference import STD_ALIASES, _complete, _key_seed, up_rotation
+from jaxgrasp.models.inference import (
+    STD_ALIASES,
+    _complete,
+    _key_seed,
+    _rotated_back,
+    up_rotation,
+)
 from jaxgrasp.models.pointr import CompletionNet
 from jaxgrasp.perception import PerceiveConfig, Perceived
 from jaxgrasp.validate import check_cloud, check_count
@@ -130,20 +134,6 @@ class ProgramOutput:
     robust: RobustResult | None = None
 
 
-def _pad_points(pts, std, samples):
-    """`buckets.pad_cloud` inside jit: D points padded to bucket(D) with copies of the
-    first, masked out."""
-    n = pts.shape[0]
-    size = bucket(n)
-    mask = jnp.arange(size) < n
-    if size == n:
-        return pts, std, samples, mask
-    pad = lambda a, axis: jnp.concatenate(
-        [a, jnp.repeat(jnp.take(a, jnp.array([0]), axis=axis), size - n, axis=axis)], axis=axis
-    )  # fmt: skip
-    return pad(pts, 0), pad(std, 0), None if samples is None else pad(samples, 1), mask
-
-
 def _completion(graphdef, params, view, mask, key, R, config: PerceiveConfig):
     """`models.complete` of a padded view, inside jit (R: the up rotation, or None)."""
     if R is not None:
@@ -151,13 +141,7 @@ def _completion(graphdef, params, view, mask, key, R, config: PerceiveConfig):
     std_kind = STD_ALIASES.get(config.std_kind, config.std_kind)
     res = _complete(graphdef, params, view, mask, key, config.num_samples, config.dropout,
                     config.keep_samples, std_kind)  # fmt: skip
-    if R is None:
-        return res
-    back = lambda a: None if a is None else jnp.dot(a, R, precision=_HIGHEST)
-    return dataclasses.replace(
-        res, points=back(res.points), samples=back(res.samples), partial=back(res.partial),
-        norm_center=back(res.norm_center), norm_rotation=R,
-    )  # fmt: skip
+    return res if R is None else _rotated_back(res, R)
 
 
 def _detection(pts, std, samples, key, w_u, smodel, config: ProgramConfig):
@@ -165,7 +149,7 @@ def _detection(pts, std, samples, key, w_u, smodel, config: ProgramConfig):
     det = config.perceive.detect
     cfg, geom, scorer = det.candidates, det.geom, get_scorer(det.scorer)
     n_real = pts.shape[0]
-    pts, std, samples, mask = _pad_points(pts, std, samples)
+    pts, std, samples, mask = pad_cloud(pts, std, samples, xp=jnp)
     n = pts.shape[0]
     k_cand, k_score = jax.random.split(key)
     normals = estimate_cloud_normals(pts, mask, None, k=min(cfg.normals_k, n_real),
@@ -173,14 +157,9 @@ def _detection(pts, std, samples, key, w_u, smodel, config: ProgramConfig):
     max_nb = n if config.max_neighbors is None else min(config.max_neighbors, n)
     search = dataclasses.replace(cfg, max_neighbors=max_nb)
     cands = generate_candidates(pts, normals, mask, k_cand, None, config=search, geom=geom)
-    removed = dict(cands.removed)
-    valid = cands.valid
     if det.support_plane is not None:
-        corners = jnp.asarray(hand_box_corners(geom))
-        above = _above_plane(cands.poses, corners, jnp.asarray(det.support_plane, jnp.float32))
-        removed[TABLE_FILTER] = jnp.sum(valid & ~above, dtype=jnp.int32)
-        valid = valid & above
-        cands = dataclasses.replace(cands, valid=valid)
+        cands = support_filter(cands, det.support_plane, geom)
+    removed, valid = dict(cands.removed), cands.valid
     C = valid.shape[0]
     K = C if config.max_candidates is None else min(config.max_candidates, C)
     num_valid = jnp.sum(valid, dtype=jnp.int32)
@@ -197,12 +176,10 @@ def _detection(pts, std, samples, key, w_u, smodel, config: ProgramConfig):
     ok = jnp.zeros((C,), bool).at[slot].set(good, mode="drop")
     if scorer.rejects is not None:
         removed[scorer.rejects] = jnp.sum(real & ~good, dtype=jnp.int32)
-    num = min(det.num, C)
-    top_s, top_i = jax.lax.top_k(jnp.where(ok, scores, -jnp.inf), num)
-    keep = ok[top_i]
-    cps = contact_points(cands.poses[top_i], cands.widths[top_i], geom)
-    res = rescore_arrays(jnp.where(keep, top_s, 0.0), cps, pts, std, w_u, mask, keep,
-                         reduction=det.reduction)  # fmt: skip
+    top_i, keep, cps, res = _select_rescore(
+        scores, ok, cands.poses, cands.widths, pts, std, mask, w_u, num=min(det.num, C),
+        geom=geom, reduction=det.reduction,
+    )  # fmt: skip
     robust = None
     if samples is not None:
         robust = robust_score(support_quality, samples, cps, mask, kappa=det.kappa,
@@ -265,8 +242,7 @@ class GraspProgram:
         smodel = load_scorer(det.scorer, det.scorer_weights if scorer_model is None
                              else scorer_model)  # fmt: skip
         self.scorer_graph, self.scorer_state = (None, None) if smodel is None else nnx.split(smodel)
-        uncertain = det.uncertainty and config.perceive.dropout
-        self.w_u = float(det.weight) if uncertain else 0.0
+        self.w_u = det.applied_weight(config.perceive.dropout)
 
     def pad_view(self, cloud, key=0) -> tuple[np.ndarray, np.ndarray]:
         """A user's view (M, 3), checked (`validate.check_cloud`), padded to the config's V
@@ -277,7 +253,7 @@ class GraspProgram:
         if len(pts) > V:
             logger.warning("cloud: %d points, resampled uniformly to the program's %d",
                            len(pts), V)  # fmt: skip
-            seed = _key_seed(_as_key(key))
+            seed = _key_seed(as_key(key))
             pts = pts[np.sort(np.random.default_rng(seed).choice(len(pts), V, replace=False))]
         view = np.zeros((V, 3), np.float32)
         view[: len(pts)] = pts
@@ -289,7 +265,7 @@ class GraspProgram:
         Asynchronous, as any jitted call; vmap it over views of one size."""
         R = None if up is None else jnp.asarray(up_rotation(up))
         return _program(self.graphdef, self.params, self.scorer_graph, self.scorer_state,
-                        jnp.asarray(view, jnp.float32), jnp.asarray(mask, bool), _as_key(key),
+                        jnp.asarray(view, jnp.float32), jnp.asarray(mask, bool), as_key(key),
                         R, jnp.float32(self.w_u), config=self.config)  # fmt: skip
 
     def __call__(self, cloud, key=0, *, up=None) -> Perceived:
@@ -300,12 +276,6 @@ class GraspProgram:
         out = jax.device_get(self.run(view, mask, key, up))
         seconds = {"program": time.perf_counter() - t}
         return to_perceived(out, np.asarray(cloud, np.float32), self.config, seconds)
-
-
-def _as_key(key):
-    if isinstance(key, int | np.integer) and not isinstance(key, bool):
-        return jax.random.key(int(key))
-    return key
 
 
 def to_perceived(
@@ -324,10 +294,7 @@ def to_perceived(
     valid = int(out.num_valid)
     total = int(det.candidates.num_samples * det.candidates.num_orientations)
     rejects = get_scorer(det.scorer).rejects  # counted in filters, not in the message
-    shown = {n: v for n, v in filters.items() if n != rejects}
-    parts = [f"{n} {v}" for n, v in sorted(shown.items(), key=lambda kv: -kv[1]) if v]
-    message = f"{valid} of {total} candidates valid" + (
-        f"; removed by {', '.join(parts)}" if parts else "")  # fmt: skip
+    message = removal_message(valid, total, {n: v for n, v in filters.items() if n != rejects})
     rob = {}
     if out.robust is not None and k:
         score = cut(out.robust.score)
@@ -337,7 +304,7 @@ def to_perceived(
             robust_std=cut(out.robust.std),
             robust_rank=np.argsort(np.argsort(-score, kind="stable")).astype(np.int32),
         )
-    applied = float(det.weight) if det.uncertainty and config.perceive.dropout else 0.0
+    applied = det.applied_weight(config.perceive.dropout)
     grasps = GraspResult(
         poses=cut(out.poses), widths=cut(out.widths), scores=cut(out.scores),
         scores_uncertainty=cut(out.scores_uncertainty), uncertainty=cut(out.uncertainty),

@@ -41,17 +41,19 @@ def pad_indices(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out, np.arange(size) < len(idx)
 
 
-def pad_cloud(pts, std, samples):
+def pad_cloud(pts, std, samples, xp=np):
     """The cloud (N, 3) padded to `bucket(N)` points (copies of its first point, masked
-    out), with its std (N,) and MC samples (T, N, 3) when given: (pts, std, samples, mask)."""
-    n = len(pts)
+    out), with its std (N,) and MC samples (T, N, 3) when given: (pts, std, samples, mask).
+    xp: the array module (numpy; jax.numpy inside jit)."""
+    n = pts.shape[0]
     size = bucket(n)
     mask = np.arange(size) < n
     if size == n:
         return pts, std, samples, mask
-    pad = lambda a, axis: np.concatenate(
-        [a, np.repeat(np.take(a, [0], axis=axis), size - n, axis=axis)], axis=axis)  # fmt: skip
-    pts = pad(np.asarray(pts, np.float32), 0)
+    first = np.zeros(1, np.int32)
+    pad = lambda a, axis: xp.concatenate(
+        [a, xp.repeat(xp.take(a, first, axis=axis), size - n, axis=axis)], axis=axis)  # fmt: skip
+    pts = pad(xp.asarray(pts, np.float32), 0)
     std = None if std is None else pad(std, 0)
-    samples = None if samples is None else pad(np.asarray(samples), 1)
+    samples = None if samples is None else pad(xp.asarray(samples), 1)
     return pts, std, samples, mask

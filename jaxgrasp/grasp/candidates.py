@@ -417,8 +417,14 @@ def explain(cands: Candidates) -> str:
     """One line: how many candidates are valid and what removed the others (largest first)."""
     if not is_concrete(cands.valid) or cands.valid.ndim != 1:
         raise InputError("explain: pass the Candidates of one cloud, outside jit")
-    removed = {k: int(v) for k, v in cands.removed.items()}
     total, valid = int(cands.valid.shape[0]), int(np.sum(np.asarray(cands.valid)))
-    parts = [f"{k} {v}" for k, v in sorted(removed.items(), key=lambda kv: -kv[1]) if v]
+    return removal_message(valid, total, cands.removed)
+
+
+def removal_message(valid: int, total: int, removed: dict) -> str:
+    """`explain`'s line from the counts: valid of total, then each filter's removals
+    (largest first)."""
+    counts = {k: int(v) for k, v in removed.items()}
+    parts = [f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]) if v]
     why = f"; removed by {', '.join(parts)}" if parts else ""
     return f"{valid} of {total} candidates valid{why}"

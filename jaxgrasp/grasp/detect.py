@@ -99,6 +99,11 @@ class DetectConfig:
             return named_w_u(self.scorer, self.w_u or "paper")
         return self.w_u
 
+    def applied_weight(self, has_std: bool) -> float:
+        """W_u as applied to a cloud with (has_std) or without a std: `weight`, or 0 where
+        there is no std or the uncertainty is off."""
+        return self.weight if (self.uncertainty and has_std) else 0.0
+
 
 @dataclasses.dataclass(frozen=True)
 class GraspResult:
@@ -163,14 +168,20 @@ def _above_plane(poses, corners, plane):
     return jnp.all(world @ plane[:3] + plane[3] >= 0.0, axis=-1)
 
 
-def _on_support(cands, filters: dict, plane, geom: HandGeometry):
-    """The candidates with those reaching below the support plane made invalid (counted)."""
+def support_filter(cands, plane, geom: HandGeometry):
+    """The candidates with those reaching below the support plane made invalid, counted in
+    `removed` under TABLE_FILTER (traceable)."""
     corners = jnp.asarray(hand_box_corners(geom))
-    above = np.asarray(_above_plane(cands.poses, corners, jnp.asarray(plane, jnp.float32)))
-    valid = np.asarray(cands.valid)
-    filters[TABLE_FILTER] = int(np.sum(valid & ~above))
-    removed = {**cands.removed, TABLE_FILTER: jnp.int32(filters[TABLE_FILTER])}
-    return dataclasses.replace(cands, valid=jnp.asarray(valid & above), removed=removed)
+    above = _above_plane(cands.poses, corners, jnp.asarray(plane, jnp.float32))
+    removed = {**cands.removed, TABLE_FILTER: jnp.sum(cands.valid & ~above, dtype=jnp.int32)}
+    return dataclasses.replace(cands, valid=cands.valid & above, removed=removed)
+
+
+def _on_support(cands, filters: dict, plane, geom: HandGeometry):
+    """`support_filter`, its count put in `filters`."""
+    cands = support_filter(cands, plane, geom)
+    filters[TABLE_FILTER] = int(cands.removed[TABLE_FILTER])
+    return cands
 
 
 def score_candidates(scorer: str, model, points, normals, cands, key, camera=None, mask=None,
@@ -244,7 +255,7 @@ def _result(top_i, keep, cps, res, robust, cands, w, config, filters, message) -
     )  # fmt: skip
 
 
-def _as_key(key) -> PRNGKeyArray:
+def as_key(key) -> PRNGKeyArray:
     """A PRNG key from a key or an int seed."""
     if isinstance(key, int | np.integer) and not isinstance(key, bool):
         return jax.random.key(int(key))
@@ -291,7 +302,7 @@ def detect_grasps(
                         config.scorer_weights if scorer_model is None else scorer_model)
     n_real, cfg = len(pts), config.candidates
     pts, std, samples, mask = pad_cloud(pts, std, samples)
-    k_cand, k_score = jax.random.split(_as_key(key))
+    k_cand, k_score = jax.random.split(as_key(key))
     normals = estimate_cloud_normals(pts, mask, cam, k=min(cfg.normals_k, n_real),
                                      radius=cfg.normals_radius)  # fmt: skip
     cands = search_candidates(pts, normals, mask, k_cand, None, cfg, config.geom)
@@ -305,7 +316,7 @@ def detect_grasps(
     message = explain(cands)
     if not ok.any():
         return _empty_result(config, filters, message, cands)
-    applied = config.weight if (config.uncertainty and std is not None) else 0.0
+    applied = config.applied_weight(std is not None)
     std_arr = np.zeros(len(pts), np.float32) if std is None else std
     top_i, keep, cps, res = _select_rescore(
         scores, ok, cands.poses, cands.widths, pts, std_arr, mask, jnp.float32(applied),
