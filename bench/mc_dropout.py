@@ -71,6 +71,12 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
     jax.block_until_ready(single(params, pts, keys[0]))
     compile_s = time.perf_counter() - t
     run_v = timed(lambda: vmapped(graphdef, params, pts, keys), repeats)
+    parts = {}
+    if profile:  # first, so that a row cut off later still printed it (stderr)
+        from devprof import device_profile  # bench/devprof.py, beside this script
+
+        parts["profile"] = device_profile(lambda: vmapped(graphdef, params, pts, keys), 3)
+        print(parts["profile"], file=sys.stderr, flush=True)
     run_s = timed(sequential, max(3, repeats // 5))
     print(f"{preset} {dtype}: vmapped {run_v * 1e3:.2f} ms, sequential {run_s * 1e3:.1f} ms",
           file=sys.stderr, flush=True)  # fmt: skip
@@ -84,7 +90,6 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
     jax.block_until_ready(complete((graphdef, params), raw, 0, passes).std)
     compile_c = time.perf_counter() - t
     run_c = timed(lambda: complete((graphdef, params), raw, 0, passes).std, repeats)
-    parts = {}
     if breakdown:  # the vmapped call's two halves, each jitted alone
         enc = jax.jit(lambda p, x: encode_apply(graphdef, p, x))
         dec = jax.jit(lambda p, s, k: mc_decode(graphdef, p, s, k)[1])
@@ -112,10 +117,6 @@ def _one(preset: str, dtype: str, passes: int, repeats: int, breakdown: bool = F
             with fps_kernel(kernel):
                 jax.block_until_ready(fn())
             parts[f"fps_{name}_ms"] = timed(fn, repeats) * 1e3
-    if profile:
-        from devprof import device_profile  # bench/devprof.py, beside this script
-
-        parts["profile"] = device_profile(lambda: vmapped(graphdef, params, pts, keys), 3)
     stats = jax.devices()[0].memory_stats() or {}
     return {
         **parts,

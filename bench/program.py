@@ -13,6 +13,7 @@ weights (gpd also needs $JAXGRASP_GPD_ROOT). Both paths get the same view, key a
             1024: one jitted call of fixed shapes, then the host copy of its output
 and the row says whether they gave the same grasps (candidate slots in the same order) and
 what the program's sizes truncated (0 everywhere: the same result by construction).
+--profile prints a device profile of each program call after the table (bench/devprof.py).
 Compile time = first call minus the median of the next --repeats calls; run time = that
 median, each call ended with its results on the host.
 Each scorer's row runs in its own process and prints as it finishes; a row still running
@@ -85,7 +86,14 @@ def _one(scorer: str, a) -> dict:
         "staged_ms": r_staged * 1e3, "compile_program_s": c_prog, "program_ms": r_prog * 1e3,
         "same": bool(same), "grasps": k,
         "truncated": {n: int(v) for n, v in out.truncated.items()},
+        **({"profile": _profile(fused)} if a.profile else {}),
     }  # fmt: skip
+
+
+def _profile(fn) -> str:
+    from devprof import device_profile  # bench/devprof.py, beside this script
+
+    return device_profile(fn, 3)
 
 
 def main() -> None:
@@ -99,6 +107,8 @@ def main() -> None:
     p.add_argument("--preset", default=None, help="random weights of this preset instead")
     p.add_argument("--row-budget-s", type=float, default=240.0,
                    help="cut a row off after this long, compile included")  # fmt: skip
+    p.add_argument("--profile", action="store_true",
+                   help="print a device profile of each program call after the table")  # fmt: skip
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.one:
@@ -109,12 +119,12 @@ def main() -> None:
           "| program compile (s) | program (ms) | staged / program | same grasps "
           "| truncated | < 60 ms (H100) |")  # fmt: skip
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---|---|---|", flush=True)
-    failed = 0
+    failed, profiles = 0, []
     for scorer in a.scorers:
         cmd = [sys.executable, __file__, "--one", scorer, "--object", a.object, "--seed",
                str(a.seed), "--passes", str(a.passes), "--repeats", str(a.repeats)]  # fmt: skip
         cmd += ["--checkpoint", a.checkpoint] * bool(a.checkpoint)
-        cmd += ["--preset", a.preset] * bool(a.preset)
+        cmd += ["--preset", a.preset] * bool(a.preset) + ["--profile"] * a.profile
         r = run_row(cmd, a.row_budget_s, scorer)
         if r is None:
             failed += 1
@@ -129,6 +139,10 @@ def main() -> None:
               f"| {r['program_ms']:.1f} | {r['staged_ms'] / r['program_ms']:.2f}x "
               f"| {'yes' if r['same'] else 'no'} ({r['grasps']}) | {cut} | {met} |",
               flush=True)  # fmt: skip
+        if "profile" in r:
+            profiles.append(f"\n#### profile: program ({scorer})\n\n{r['profile']}")
+    for text in profiles:
+        print(text)
     sys.exit(1 if failed else 0)
 
 

@@ -25,6 +25,8 @@ from jaxtyping import Array, Float, UInt8
 
 from jaxgrasp.atomic import write_npz
 from jaxgrasp.errors import InputError
+from jaxgrasp.ops.split_precision import resolve as resolve_split
+from jaxgrasp.ops.split_precision import split_conv
 
 GPD_ROOT_ENV = "JAXGRASP_GPD_ROOT"
 IMAGE_SIZE = 60
@@ -67,11 +69,20 @@ def _max_pool2(x: Float[Array, "n h w c"]) -> Float[Array, "n h2 w2 c"]:
 class GPDLeNet(nnx.Module):
     """GPD's LeNet for 15-channel 60x60 grasp images; __call__ gives the two logits (N, 2).
 
-    Parameters are named conv1, conv2, ip1, ip2 (GPD's names). All layers use float32 at
-    `precision` (HIGHEST by default, so an accelerator does not round to TF32/bf16).
+    Parameters are named conv1, conv2, ip1, ip2 (GPD's names). All layers compute in float32:
+    the dense ones at `precision` (HIGHEST by default, so an accelerator does not round to
+    TF32/bf16), the convolutions by `conv` (`ops.split_precision.split_conv`: "float32" at
+    HIGHEST; "bf16x6" / "bf16x3" as matrix products of input windows on bfloat16 units, the
+    operands split into bfloat16 parts, float32's accuracy / about 1e-5; "auto": float32 on
+    a CPU, bf16x6 elsewhere). conv1's input, the images' integers 0..255, is exact in
+    bfloat16, so only its weights are split (3 terms) in either bf16 mode. On an H100
+    GPD's convolutions in float32 took 70 ms for 2048 images (cuDNN's direct kernel), most
+    of the grasp stage.
     """
 
-    def __init__(self, rngs: nnx.Rngs, precision=jax.lax.Precision.HIGHEST):
+    def __init__(self, rngs: nnx.Rngs, precision=jax.lax.Precision.HIGHEST, conv: str = "auto"):
+        resolve_split(conv)  # a bad mode fails here, not at the first call
+        self.conv_mode = conv
         conv = dict(padding="VALID", precision=precision, rngs=rngs)
         self.conv1 = nnx.Conv(IMAGE_CHANNELS, 20, (5, 5), **conv)
         self.conv2 = nnx.Conv(20, 50, (5, 5), **conv)
@@ -84,8 +95,14 @@ class GPDLeNet(nnx.Module):
         if len(shape) != 4 or shape[1:] != (IMAGE_SIZE, IMAGE_SIZE, IMAGE_CHANNELS):
             raise InputError(f"GPD images: expected shape (N, 60, 60, 15), got {shape}")
         x = jnp.asarray(images).astype(jnp.float32)
-        x = _max_pool2(self.conv1(x))
-        x = _max_pool2(self.conv2(x))
+        mode = resolve_split(self.conv_mode)
+        if mode == "float32":
+            x = _max_pool2(self.conv1(x))
+            x = _max_pool2(self.conv2(x))
+        else:
+            c1, c2 = self.conv1, self.conv2
+            x = _max_pool2(split_conv(x, c1.kernel[...], mode, exact_input=True) + c1.bias[...])
+            x = _max_pool2(split_conv(x, c2.kernel[...], mode) + c2.bias[...])
         return x.reshape(x.shape[0], FLAT_FEATURES)
 
     def __call__(self, images: UInt8[Array, "n 60 60 15"]) -> Float[Array, "n 2"]:

@@ -32,6 +32,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from jaxgrasp.atomic import write_npz
 from jaxgrasp.errors import InputError
+from jaxgrasp.ops.split_precision import resolve as resolve_split
+from jaxgrasp.ops.split_precision import split_dot
 
 # PointNetGPD's values (README of ../shared/pointnetgpd, from dataset.py / main_test.py).
 NUM_CLASSES = 3  # pointnetgpd_3class.model, the default inference model
@@ -63,10 +65,37 @@ def _torch_uniform(fan_in: int):
     return init
 
 
-def _dense(d_in: int, d_out: int, rngs: nnx.Rngs) -> nnx.Linear:
-    """A Linear layer, or a kernel-size-1 Conv1d on channels-last points."""
-    init = _torch_uniform(d_in)
-    return nnx.Linear(d_in, d_out, precision=PRECISION, kernel_init=init, bias_init=init, rngs=rngs)
+class _Dense(nnx.Linear):
+    """A Linear layer, or a kernel-size-1 Conv1d on channels-last points, in float32 by
+    `matmul` (`ops.split_precision`: "float32" at HIGHEST, "bf16x6" / "bf16x3" on bfloat16
+    matrix units with split operands, "auto" float32 on a CPU and bf16x3 elsewhere: scores
+    within 1e-6 of float32's on an H100, `bench/scorer_nets.py`)."""
+
+    def __init__(self, d_in: int, d_out: int, matmul: str, rngs: nnx.Rngs):
+        resolve_split(matmul)  # a bad mode fails here, not at the first call
+        init = _torch_uniform(d_in)
+        super().__init__(d_in, d_out, precision=PRECISION, kernel_init=init, bias_init=init,
+                         rngs=rngs)  # fmt: skip
+        self.matmul = matmul
+
+    def __call__(self, x):
+        mode = resolve_split(self.matmul, "bf16x3")
+        if mode == "float32":
+            return super().__call__(x)
+        return split_dot(x, self.kernel[...], mode) + self.bias[...]
+
+
+def _dense(d_in: int, d_out: int, rngs: nnx.Rngs, matmul: str = "auto") -> nnx.Linear:
+    return _Dense(d_in, d_out, matmul, rngs)
+
+
+def set_matmul(model: nnx.Module, mode: str) -> None:
+    """Set how every layer of a PointNetGPD (or any module holding its layers) multiplies:
+    "auto", "float32", "bf16x3" or "bf16x6" (`_Dense`), in place."""
+    resolve_split(mode)
+    for _, node in nnx.iter_graph(model):
+        if isinstance(node, _Dense):
+            node.matmul = mode
 
 
 def _bn(dim: int, rngs: nnx.Rngs) -> nnx.BatchNorm:
@@ -81,16 +110,16 @@ def _block(dense: nnx.Linear, bn: nnx.BatchNorm, x, ura, relu: bool = True):
 class STN3d(nnx.Module):
     """PointNet's input transform: (..., N, 3) points -> (..., 3, 3) T, identity included."""
 
-    def __init__(self, *, rngs: nnx.Rngs):
+    def __init__(self, *, rngs: nnx.Rngs, matmul: str = "auto"):
         self.conv1, self.conv2, self.conv3 = (
-            _dense(3, 64, rngs),
-            _dense(64, 128, rngs),
-            _dense(128, 1024, rngs),
+            _dense(3, 64, rngs, matmul),
+            _dense(64, 128, rngs, matmul),
+            _dense(128, 1024, rngs, matmul),
         )
         self.fc1, self.fc2, self.fc3 = (
-            _dense(1024, 512, rngs),
-            _dense(512, 256, rngs),
-            _dense(256, 9, rngs),
+            _dense(1024, 512, rngs, matmul),
+            _dense(512, 256, rngs, matmul),
+            _dense(256, 9, rngs, matmul),
         )
         self.bn1, self.bn2, self.bn3 = _bn(64, rngs), _bn(128, rngs), _bn(1024, rngs)
         self.bn4, self.bn5 = _bn(512, rngs), _bn(256, rngs)
@@ -112,12 +141,12 @@ class PointNetFeat(nnx.Module):
     Returns (global feature (..., 1024), T (..., 3, 3)).
     """
 
-    def __init__(self, *, rngs: nnx.Rngs):
-        self.stn = STN3d(rngs=rngs)
+    def __init__(self, *, rngs: nnx.Rngs, matmul: str = "auto"):
+        self.stn = STN3d(rngs=rngs, matmul=matmul)
         self.conv1, self.conv2, self.conv3 = (
-            _dense(3, 64, rngs),
-            _dense(64, 128, rngs),
-            _dense(128, 1024, rngs),
+            _dense(3, 64, rngs, matmul),
+            _dense(64, 128, rngs, matmul),
+            _dense(128, 1024, rngs, matmul),
         )
         self.bn1, self.bn2, self.bn3 = _bn(64, rngs), _bn(128, rngs), _bn(1024, rngs)
 
@@ -137,19 +166,21 @@ class PointNetGPD(nnx.Module):
     The attribute names mirror torch's (`feat.stn.conv1`, `fc1`, `bn1`, ...), so weights map
     one to one. BatchNorm uses batch statistics when `use_running_average` is False (the
     constructor's default, for training; needs a leading batch axis) and running statistics
-    when True (`model.eval()`, or per call). Score: softmax(logits)[..., k - 1], the
-    probability of the best class (class 2 "good" of the 3-class model).
+    when True (`model.eval()`, or per call). `matmul`: how its layers multiply in float32
+    (`_Dense`; off a CPU, bfloat16 units with split operands: on an H100 the float32
+    products of scoring 1586 grasps took 15.7 ms on FMA units). Score: softmax(logits)[...,
+    k - 1], the probability of the best class (class 2 "good" of the 3-class model).
     """
 
-    def __init__(self, num_classes: int = NUM_CLASSES, *, rngs: nnx.Rngs):
+    def __init__(self, num_classes: int = NUM_CLASSES, *, rngs: nnx.Rngs, matmul: str = "auto"):
         if not isinstance(num_classes, int) or num_classes < 2:
             raise InputError(f"num_classes must be an int >= 2, got {num_classes!r}")
         self.num_classes = num_classes
-        self.feat = PointNetFeat(rngs=rngs)
+        self.feat = PointNetFeat(rngs=rngs, matmul=matmul)
         self.fc1, self.fc2, self.fc3 = (
-            _dense(1024, 512, rngs),
-            _dense(512, 256, rngs),
-            _dense(256, num_classes, rngs),
+            _dense(1024, 512, rngs, matmul),
+            _dense(512, 256, rngs, matmul),
+            _dense(256, num_classes, rngs, matmul),
         )
         self.bn1, self.bn2 = _bn(512, rngs), _bn(256, rngs)
 

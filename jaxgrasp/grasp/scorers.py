@@ -21,6 +21,7 @@ weights. `register_scorer` adds a scorer of your own; `detect_grasps` then takes
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -34,7 +35,13 @@ from flax import nnx
 from jaxgrasp.errors import InputError
 from jaxgrasp.grasp.antipodal import antipodal_quality_poses
 from jaxgrasp.grasp.buckets import MIN_BUCKET, bucket
-from jaxgrasp.grasp.gpd_images import gpd_shadow, grasp_images, hand_images, point_counts
+from jaxgrasp.grasp.gpd_images import (
+    gpd_shadow,
+    grasp_images,
+    hand_images,
+    point_counts,
+    quarter_octave,
+)
 from jaxgrasp.grasp.gpd_net import GPDLeNet, gpd_score, load_dense_weights, load_gpd_conv_weights
 from jaxgrasp.grasp.gripper import closing_region
 from jaxgrasp.grasp.pointnet import (
@@ -225,9 +232,28 @@ def gpd_hand_images(points, normals, mask, camera, key, hands, image_batch="auto
                        batch_size=resolve_image_batch(image_batch))  # fmt: skip
 
 
+@functools.partial(jax.jit, static_argnames=("graphdef", "max_points"))
+def _gpd_one_call(graphdef, state, points, normals, mask, hands, max_points: int):
+    """A complete cloud's GPD scores of all `hands` in one call: images (every hand in one
+    vmap, its volume's points compacted to max_points) and LeNet."""
+    shadow, shadow_mask = gpd_shadow_points(None, None, None)
+    images = grasp_images(points, normals, mask, shadow, shadow_mask, *hands,
+                          max_points=max_points)  # fmt: skip
+    logits = nnx.merge(graphdef, state)(images)
+    return logits[:, 1] - logits[:, 0]
+
+
 def _score_gpd(model, x: ScoreInputs):
     c, i = x.cands, x.idx
     hands = (c.rotations[i], c.samples[i], c.bottoms[i], c.centers[i])
+    if x.camera is None and resolve_image_batch(x.image_batch) is None:
+        # No shadow and all of a chunk's hands in one vmap anyway (an accelerator's
+        # default): one call for every hand, its size the fullest volume's (one host sync),
+        # instead of `hand_images`' chunks sized by their own fullest volumes, whose host
+        # work left an H100 idle for half of the 157 ms it took to score 1586 hands.
+        counts = np.asarray(point_counts(x.points, x.mask, *hands))
+        size = min(quarter_octave(counts.max(initial=0)), int(np.shape(x.points)[0]))
+        return _gpd_one_call(*nnx.split(model), x.points, x.normals, x.mask, hands, size), x.real
     images = gpd_hand_images(x.points, x.normals, x.mask, x.camera, x.key, hands,
                              x.image_batch)  # fmt: skip
     return gpd_score(model, images), x.real
