@@ -3,7 +3,8 @@
   python bench/grasp.py --points 8192 --samples 500 --grasps 15 1000 --repeats 10
 
 The cloud is an evenly sampled built-in object (`--object`, in meters, as a completion gives
-it: no camera, so the GPD images have no shadow channels) with a synthetic per-point std.
+it: no camera, so the GPD images have no shadow channels) with a synthetic per-point std
+(`jaxgrasp.experiments.synthetic`).
 Rows:
   whole stage   `detect.detect_grasps` with the gpd and the pointnet scorer (trained weights
                 as shipped; gpd also needs $JAXGRASP_GPD_ROOT for GPD's conv layers): normals,
@@ -55,9 +56,8 @@ import numpy as np
 from cpu_load import cpu_busy, wait_for_quiet  # bench/cpu_load.py
 from devprof import device_profile  # bench/devprof.py
 
-from jaxgrasp.data.procedural import make_builtin
-from jaxgrasp.data.views import complete_cloud
 from jaxgrasp.errors import InputError
+from jaxgrasp.experiments.synthetic import cloud_with_std, random_grasps
 from jaxgrasp.grasp.candidates import estimate_cloud_normals, grasp_candidates
 from jaxgrasp.grasp.detect import (
     DEFAULT_NUM,
@@ -66,15 +66,12 @@ from jaxgrasp.grasp.detect import (
     detect_grasps,
     score_candidates,
 )
-from jaxgrasp.grasp.gripper import ROBOTIQ_2F85, contact_points
 from jaxgrasp.grasp.rescore import rescore, rescore_arrays
 from jaxgrasp.grasp.scorers import default_w_u, load_scorer, resolve_image_batch
-from jaxgrasp.ops.transforms import random_rotation
 
 TARGET_STAGE_MS, TARGET_STAGE_DEVICE = 50.0, "H100"  # whole grasp stage, issue brief
 TARGET_RESCORE_MS = 1.0  # Algorithm 1 for 15 grasps, any device, issue brief
 TARGET_RESCORE_GRASPS = 15
-FAR_STD_M = (0.002, 0.006)  # the paper's std on the far side of objects: 2 to 6 mm
 
 
 def _block(x):
@@ -104,27 +101,6 @@ class Timer:
             runs.append(time.perf_counter() - t0)
         run = statistics.median(runs)
         return (max(first - run, 0.0), run), out
-
-
-def make_cloud(name: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """n surface points of a built-in object (m) and a std that is 0 on the side facing +x
-    (the seen side of a completion) and FAR_STD_M elsewhere."""
-    pts = complete_cloud(make_builtin(name), n).astype(np.float32)
-    rng = np.random.default_rng(seed)
-    far = pts[:, 0] < np.median(pts[:, 0])
-    std = np.where(far, rng.uniform(*FAR_STD_M, n), 0.0).astype(np.float32)
-    return pts, std
-
-
-def random_grasps(points, g: int, seed: int):
-    """g grasps (scores, contact points (g, 8, 3)) at random cloud points, random rotations."""
-    keys = jax.random.split(jax.random.key(seed), g + 2)
-    rot = jax.vmap(random_rotation)(keys[2:])
-    idx = jax.random.choice(keys[0], points.shape[0], (g,), replace=g > points.shape[0])
-    T = jnp.zeros((g, 4, 4)).at[:, :3, :3].set(rot).at[:, :3, 3].set(points[idx]).at[:, 3, 3].set(1)
-    widths = jnp.full((g,), 0.05, jnp.float32)
-    scores = jax.random.normal(keys[1], (g,))
-    return scores, contact_points(T, widths, ROBOTIQ_2F85)
 
 
 def whole_rows(points, std, scorer, config, timer, seed):
@@ -266,7 +242,7 @@ def groups(a) -> list[str]:
 
 def run_group(group: str, a) -> None:
     """Measure one group and print each row as a JSON line as soon as it is timed."""
-    points, std = (jnp.asarray(x) for x in make_cloud(a.object, a.points, a.seed))
+    points, std = (jnp.asarray(x) for x in cloud_with_std(a.object, a.points, a.seed))
     config = dataclasses.replace(DETECTION_CANDIDATES, num_samples=a.samples)
     dev = jax.devices()[0]
     # Other jobs on a shared CPU skew CPU timings; on an accelerator only measure them.

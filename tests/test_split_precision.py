@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from jaxgrasp.data.procedural import make_builtin
-from jaxgrasp.data.views import complete_cloud
+from jaxgrasp.experiments.synthetic import cloud_with_std
 from jaxgrasp.grasp import pointnet as pn
 from jaxgrasp.grasp import scorers
 from jaxgrasp.grasp.candidates import estimate_cloud_normals, grasp_candidates
@@ -128,7 +127,7 @@ def test_lenet_and_pointnet_modes_agree_with_float32():
 def test_gpd_one_call_scores_match_the_chunked_path():
     """A complete cloud's GPD scores in one call (an accelerator's default) are the chunked
     path's (the CPU's default), bit for bit."""
-    pts = jnp.asarray(complete_cloud(make_builtin("mug"), 2048).astype(np.float32))
+    pts = jnp.asarray(cloud_with_std("mug", 2048, 0)[0])
     cfg = dataclasses.replace(DETECTION_CANDIDATES, num_samples=40)
     k_cand, k_score = jax.random.split(jax.random.key(0))
     normals = estimate_cloud_normals(pts, k=cfg.normals_k)

@@ -7,4 +7,6 @@ stats           Wilson intervals, bootstrap and paired bootstrap over trials
 completion_eval completion on held-out objects: baselines, the network, MC calibration
 sim_sweep       the grasps and settled placements of the simulation benchmarks
 gpd_reference   GPD's own recorded runs: clouds, hand, candidates, and the overlap metric
+synthetic       the grasp stage's synthetic inputs: a cloud with a completion-like std, random
+                grasps
 """
