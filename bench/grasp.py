@@ -43,9 +43,7 @@ import dataclasses
 import datetime
 import json
 import os
-import selectors
 import statistics
-import subprocess
 import sys
 import time
 from functools import partial
@@ -55,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from cpu_load import cpu_busy, wait_for_quiet  # bench/cpu_load.py
 from devprof import device_profile  # bench/devprof.py
+from rows import stream_rows  # bench/rows.py
 
 from jaxgrasp.errors import InputError
 from jaxgrasp.experiments.synthetic import cloud_with_std, random_grasps
@@ -278,30 +277,6 @@ def run_group(group: str, a) -> None:
         emit(text=profile_text(points, normals, cands, models, a.seed))
 
 
-def stream_group(group: str, argv: list[str], budget_s: float):
-    """Run one group's process; yield its JSON lines as they come, then None if it was cut
-    off after budget_s (or {"failed": exit code})."""
-    cmd = [sys.executable, __file__, *argv, "--group", group]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=os.environ)
-    deadline = time.monotonic() + budget_s
-    with selectors.DefaultSelector() as sel:
-        sel.register(proc.stdout, selectors.EVENT_READ)
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0 or not sel.select(timeout=left):
-                proc.kill()
-                proc.wait()
-                yield None
-                return
-            line = proc.stdout.readline()
-            if not line:
-                break
-            if line.startswith("{"):
-                yield json.loads(line)
-    if proc.wait():
-        yield {"failed": proc.returncode}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--object", default="mug", help="built-in object to sample (default mug)")
@@ -343,7 +318,8 @@ def main() -> None:
     print("|---|---|---:|---:|---:|---|---|---|", flush=True)
     texts, busy, failed = [], [], 0
     for group in groups(a):
-        for msg in stream_group(group, argv, a.row_budget_s):
+        cmd = [sys.executable, __file__, *argv, "--group", group]
+        for msg in stream_rows(cmd, a.row_budget_s):
             if msg is None or "failed" in msg:
                 why = (f"cut off after {a.row_budget_s:g} s (--row-budget-s)" if msg is None
                        else f"failed (exit {msg['failed']})")  # fmt: skip

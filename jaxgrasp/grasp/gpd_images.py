@@ -53,15 +53,20 @@ def volume_counts(
     pass to `grasp_images` as max_points / max_shadow (their maximum, or a bucket above)."""
     points, rots = jnp.asarray(points), jnp.asarray(rots)
     real = geometry_dtype(points, rots)
+    shadow, shadow_mask = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
 
     def one(hand):
-        _, ip = cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)
-        _, is_ = cropped_unit(jnp.asarray(shadow), jnp.asarray(shadow_mask, bool), *hand, geom,
-                               real)  # fmt: skip
-        return jnp.sum(ip, dtype=jnp.int32), jnp.sum(is_, dtype=jnp.int32)
+        return (_volume_count(points, mask, hand, geom, real),
+                _volume_count(shadow, shadow_mask, hand, geom, real))  # fmt: skip
 
     hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
     return jax.lax.map(one, hands, batch_size=batch_size)
+
+
+def _volume_count(points, mask, hand, geom: ImageGeometry, real) -> Int[Array, ""]:
+    """How many of `points` (under `mask`) lie inside one hand's image volume."""
+    return jnp.sum(cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)[1],
+                   dtype=jnp.int32)  # fmt: skip
 
 @partial(jax.jit, static_argnames=("geom", "batch_size"))
 def point_counts(points, mask, rots, samples, bottoms, centers, geom=DEFAULT_GEOMETRY,
@@ -71,8 +76,7 @@ def point_counts(points, mask, rots, samples, bottoms, centers, geom=DEFAULT_GEO
     real = geometry_dtype(points, rots)
 
     def one(hand):
-        return jnp.sum(cropped_unit(points, jnp.asarray(mask, bool), *hand, geom, real)[1],
-                       dtype=jnp.int32)  # fmt: skip
+        return _volume_count(points, mask, hand, geom, real)
 
     hands = (rots, jnp.asarray(samples), jnp.asarray(bottoms), jnp.asarray(centers))
     return jax.lax.map(one, hands, batch_size=batch_size)
