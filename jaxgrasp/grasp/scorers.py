@@ -72,10 +72,10 @@ _CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 # wider steps gain nothing (a mug view: 1.7-1.9 s with 32, 1.9-2.8 s with 128 or 512), and 16
 # took 5-10% less than 32 on four of GPD's views (2-core CPU, 2026-12-24, best of 5 each,
 # interleaved: baseball 2.82 / 3.05 s, gelatin box 2.25 / 2.50, clamp 2.04 / 2.16, chips can
-# 3.37 / 3.62; 8 was level with 16); on a
-# GPU each step is a loop of small kernels, so fewer, wider steps should launch fewer kernels
-# for the same work (reasoned, not yet timed: bench/grasp.py --image-batch 32 compares). The
-# images are the same bits at any batch.
+# 3.37 / 3.62; 8 was level with 16); on a GPU each step is a loop of small kernels, and a
+# whole chunk in one vmap took the gpd stage 11% under 32 per step (H100, 2026-12-15,
+# bench/grasp.py --image-batch 32). The images are the same bits at any batch. With no
+# shadow and a whole chunk per vmap, `_score_gpd` images every hand in one call.
 GPD_IMAGE_BATCH = MappingProxyType({"cpu": 16})
 
 
