@@ -8,6 +8,9 @@ hands and views. `gpd_shadow` is GPD's occluded-space sampling. One image: `gpd_
 
 from __future__ import annotations
 
+import itertools
+import os
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import jax
@@ -27,6 +30,7 @@ from jaxgrasp.grasp.gpd_image import (
     interleave,
     point_channels,
     shadow_channels,
+    shadow_channels_rows,
 )
 from jaxgrasp.grasp.gpd_pixels import NUM_PROJECTIONS, SHADOW_MEANS, resolve_order
 
@@ -163,19 +167,20 @@ def block_counts(centres, radii, rots, samples, bottoms, centers, geom=DEFAULT_G
     return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
 
 
-@partial(jax.jit, static_argnames=("geom", "batch_size", "max_blocks", "order", "real"))
-def shadow_block_images(blocks, block_mask, centres, radii, rots, samples, bottoms, centers,
-                        geom, batch_size, max_blocks, order, real):  # fmt: skip
+@partial(jax.jit, static_argnames=("geom", "batch_size", "max_blocks", "real"))
+def shadow_block_images(block_rows, block_mask, centres, radii, rots, samples, bottoms, centers,
+                        geom, batch_size, max_blocks, real):  # fmt: skip
     """The shadow channels ("sum" mean) of each hand from the `max_blocks` blocks its volume
     meets (the empty last block fills the unused slots): the same bits as from every
-    shadow point, since points outside the volume add nothing and the sum has no order."""
-    empty = blocks.shape[0] - 1
+    shadow point, since points outside the volume add nothing and the sum has no order.
+    block_rows (3, B, block): the blocks of `shadow_blocks` as coordinate rows."""
+    empty = block_mask.shape[0] - 1
 
     def one(hand):
         hit = _block_hits(centres, radii, hand, geom, real)
         ids = jnp.nonzero(hit, size=max_blocks, fill_value=empty)[0]
-        sh, shm = blocks[ids].reshape(-1, 3), block_mask[ids].reshape(-1)
-        return shadow_channels(sh, shm, hand, geom, real, order, "sum")
+        xyz, shm = block_rows[:, ids].reshape(3, -1), block_mask[ids].reshape(-1)
+        return shadow_channels_rows(xyz, shm, hand, geom, real)
 
     return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
 
@@ -268,29 +273,71 @@ def shadow_channel_images(shadow, shadow_mask, rots, samples, bottoms, centers, 
 
     return jax.lax.map(one, (rots, samples, bottoms, centers), batch_size=batch_size)
 
-def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int, step: int = 64,
-                     minimum: int = 256) -> Array:
-    """fn(hands_of_chunk, size) over the hands sorted by `counts`, largest first, `chunk`
-    at a time, each chunk compacted to its own largest count (rounded up by `quarter_octave`
-    with `step` and `minimum`, at most `limit`); the outputs back in the hands' order. The
-    last chunk, the one of the fewest points, holds the rest, padded with copies of its last
-    hand to a quarter-octave count of hands (at most 19% more)."""
+def volume_chunks(counts: np.ndarray, chunk: int, limit: int, step: int = 64,
+                  minimum: int = 256) -> tuple[list[tuple[np.ndarray, int]], np.ndarray]:
+    """The hands sorted by `counts`, largest first, `chunk` at a time: [(hand indices, size)]
+    with each chunk's largest count rounded up by `quarter_octave` (`step`, `minimum`, at
+    most `limit`), and the permutation that puts the chunks' concatenated rows back in the
+    hands' order. The last chunk, the one of the fewest points, holds the rest, padded with
+    copies of its last hand to a quarter-octave count of hands (at most 19% more)."""
     g = len(counts)
     order = np.argsort(-np.asarray(counts, np.int64), kind="stable")
-    outs = []
+    plan = []
     for start in range(0, g, chunk):
         sel = order[start : start + chunk]
         if len(sel) < chunk:
             n = min(quarter_octave(len(sel), step=16, minimum=16), chunk)
             sel = np.concatenate([sel, np.repeat(sel[-1:], n - len(sel))])
-        size = min(quarter_octave(counts[sel].max(initial=0), step, minimum), limit)
-        outs.append(fn(tuple(h[sel] for h in hands), size))
-    return jnp.concatenate(outs)[:g][np.argsort(order)]
+        plan.append((sel, min(quarter_octave(counts[sel].max(initial=0), step, minimum), limit)))
+    return plan, np.argsort(order)
+
+
+# Compiled calls on a CPU run one at a time when dispatched from one thread, and XLA's own
+# threads gain little on the images' small steps: on a 2-core CPU two chunks of 512 hands
+# took 0.41-0.44 s one after the other and 0.34-0.35 s from two threads (a chunk alone
+# 0.21 s; 0.31 s on one core). So on a CPU the chunks go to up to this many threads.
+MAX_CHUNK_WORKERS = 8
+
+
+def chunk_workers(workers: int | None, like) -> int:
+    """Threads for `run_calls`: `workers`, or where None, one per CPU core this process may
+    use (at most MAX_CHUNK_WORKERS) when `like` lives on a CPU, else 1 (an accelerator's
+    calls are queued asynchronously from one thread anyway)."""
+    if workers is not None:
+        return max(1, int(workers))
+    if {d.platform for d in jnp.asarray(like).devices()} != {"cpu"}:
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity masks (macOS)
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_CHUNK_WORKERS))
+
+
+def run_calls(calls, workers: int) -> list:
+    """The results of the thunks `calls`, in order: called one after the other (workers 1),
+    or on `workers` threads, each call run to completion (`block_until_ready`) on its
+    thread so that the compiled calls run side by side. Same results either way."""
+    if workers <= 1 or len(calls) <= 1:
+        return [call() for call in calls]
+    with ThreadPoolExecutor(min(workers, len(calls)), thread_name_prefix="jaxgrasp-images") as pool:
+        futures = [pool.submit(lambda call=call: jax.block_until_ready(call())) for call in calls]
+        return [f.result() for f in futures]
+
+
+def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int, step: int = 64,
+                     minimum: int = 256, workers: int | None = 1) -> Array:
+    """fn(hands_of_chunk, size) over the chunks of `volume_chunks` (on `workers` threads, see
+    `run_calls`; None: `chunk_workers`' default), the outputs back in the hands' order."""
+    plan, back = volume_chunks(counts, chunk, limit, step, minimum)
+    calls = [partial(fn, tuple(h[sel] for h in hands), size) for sel, size in plan]
+    return jnp.concatenate(run_calls(calls, chunk_workers(workers, hands[0])))[back]
 
 def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
                 geom: ImageGeometry = DEFAULT_GEOMETRY, batch_size: int | None = 32,
                 order: str | None = None, shadow_mean: str = "sum",
-                chunk: int | None = None) -> UInt8[Array, "g size size 15"]:  # fmt: skip
+                chunk: int | None = None,
+                workers: int | None = None) -> UInt8[Array, "g size size 15"]:  # fmt: skip
     """`grasp_images`, each image built from the points inside its hand's volume only: the
     same bits.
 
@@ -306,8 +353,13 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     volume meets (`block_counts`, `shadow_block_images`), since the sum needs no order; a
     view's shadow has tens of thousands of points and a hand's volume holds a few percent
     of them. "running" mean: compacted in order, like the points (`volume_counts`).
+    On a CPU the chunks of both halves run side by side on the cores (`run_calls`), and one
+    compiled call puts the halves back in the hands' order and interleaves them
+    (`_assemble`).
     batch_size: hands per lax.map step inside a chunk (memory: about 40 B per point per
     hand); None: the whole chunk in one vmap, the counts a chunk at a time too.
+    workers: threads the chunks' calls run on (`run_calls`); None: one per core on a CPU
+    (`chunk_workers`), else 1. The same images whatever the number.
     """
     if shadow_mean not in SHADOW_MEANS:
         raise InputError(f"shadow_mean must be one of {SHADOW_MEANS}, got {shadow_mean!r}")
@@ -319,7 +371,8 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     pts, nrm, msk = jnp.asarray(points), jnp.asarray(normals), jnp.asarray(mask, bool)
     real = geometry_dtype(pts, hands[0])  # one for both halves, as `grasp_image` has
     if shadow_mean == "sum":
-        blocks = tuple(jnp.asarray(b) for b in shadow_blocks(shadow, shadow_mask, SHADOW_BLOCK))
+        blocks = shadow_blocks(shadow, shadow_mask, SHADOW_BLOCK)
+        blocks = tuple(jnp.asarray(b) for b in (np.moveaxis(blocks[0], 2, 0), *blocks[1:]))
         n_sh = block_counts(*blocks[2:], *hands, geom, batch_size=count_batch)
         n_pts = point_counts(pts, msk, *hands, geom, batch_size=count_batch)
     else:
@@ -333,22 +386,41 @@ def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, botto
     def point_ch(h, n):
         return point_channel_images(pts, nrm, msk, *h, geom, batch, n, order, real)
 
-    point_part = by_volume_chunks(point_ch, n_pts, hands, chunk, np.shape(points)[0])
+    point_plan = volume_chunks(n_pts, chunk, np.shape(points)[0])
     if shadow_mean == "sum":
         def shadow_ch(h, n):
-            return shadow_block_images(*blocks, *h, geom, batch, n, order, real)
+            return shadow_block_images(*blocks, *h, geom, batch, n, real)
 
-        limit = blocks[0].shape[0] - 1
-        shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, max(limit, 1), step=4,
-                                       minimum=4)  # fmt: skip
+        shadow_plan = volume_chunks(n_sh, chunk, max(blocks[1].shape[0] - 1, 1), step=4,
+                                    minimum=4)  # fmt: skip
     else:
         sh, shm = jnp.asarray(shadow), jnp.asarray(shadow_mask, bool)
 
         def shadow_ch(h, n):
             return shadow_channel_images(sh, shm, *h, geom, batch, n, order, shadow_mean, real)
 
-        shadow_part = by_volume_chunks(shadow_ch, n_sh, hands, chunk, np.shape(shadow)[0])
-    return interleave(point_part, shadow_part)
+        shadow_plan = volume_chunks(n_sh, chunk, np.shape(shadow)[0])
+    plans = (point_plan, shadow_plan)
+    queue = []  # (half, call): both halves' chunks, the fullest first, alternating
+    for steps in itertools.zip_longest(*(plan for plan, _ in plans)):
+        for half, (fn, step) in enumerate(zip((point_ch, shadow_ch), steps, strict=True)):
+            if step is not None:
+                sel, n = step
+                queue.append((half, partial(fn, tuple(h[sel] for h in hands), n)))
+    outs = run_calls([call for _, call in queue], chunk_workers(workers, pts))
+    halves = tuple(tuple(o for o, (k, _) in zip(outs, queue, strict=True) if k == half)
+                   for half in (0, 1))  # fmt: skip
+    return _assemble(*halves, *(jnp.asarray(back) for _, back in plans))
+
+
+@jax.jit
+def _assemble(point_outs, shadow_outs, point_back, shadow_back):
+    """The chunks' point and shadow channels back in the hands' order and interleaved, in
+    one compiled call: XLA writes the images once (on a 2-core CPU 0.06 s for 4096 hands,
+    where concatenating, reordering and interleaving one after the other took 0.6 s)."""
+    return interleave(jnp.concatenate(point_outs)[point_back],
+                      jnp.concatenate(shadow_outs)[shadow_back])  # fmt: skip
+
 
 def _unique_rows(v: np.ndarray, counts: bool = False):
     """np.unique(v, axis=0) of integer rows (N, 3), the same rows in the same (lexicographic)

@@ -241,10 +241,20 @@ def shadow_means(u, inside, size: int, real, shadow_mean: str, order: str):
         step = lambda state, value, k: _running_mean_step(state, value, k, real)
         zeros = jnp.zeros((NUM_PROJECTIONS, npix), jnp.float32)
         return _scan(order)(step, take(dep, seg[0]), seg, zeros), seg[2]
-    dep, flat = _projected(u, inside, size, real)
+    return shadow_sums_rows((u[:, 0], u[:, 1], u[:, 2]), inside, size, real)
+
+
+def shadow_sums_rows(u, inside, size: int, real):
+    """`shadow_means`' "sum" mean of unit coordinates given as rows (u0, u1, u2)."""
+    npix = size * size
+    cell = jnp.asarray(1.0, real) / size
+    cells = [jnp.minimum(jnp.floor(ui / cell), size - 1).astype(jnp.int32) for ui in u]
     # One flat index over the 3 projections (each with its cropped slot npix), scalar adds.
-    idx = (flat + jnp.arange(NUM_PROJECTIONS, dtype=jnp.int32)[:, None] * (npix + 1)).ravel()
-    fixed = jnp.round(jnp.clip(dep, 0, 1) * (2**_FIXED_BITS)).astype(jnp.int32).ravel()
+    idx = jnp.concatenate([
+        jnp.where(inside, (size - 1 - cells[rows]) * size + cells[cols], npix) + k * (npix + 1)
+        for k, (rows, cols, _) in enumerate(PROJECTIONS)])  # fmt: skip
+    fixed = jnp.concatenate([jnp.round(jnp.clip(u[dep], 0, 1) * (2**_FIXED_BITS))
+                             for _, _, dep in PROJECTIONS]).astype(jnp.int32)  # fmt: skip
     bins = jnp.zeros((NUM_PROJECTIONS * (npix + 1),), jnp.int32)
 
     def scatter(v):
