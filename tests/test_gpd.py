@@ -14,6 +14,8 @@ so whole lines of points change pixel. The differing values lie along those line
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -171,8 +173,9 @@ def test_vmap_equals_single_and_empty_crop(vectors):
     # shadow channels apart, come back in their order with the same bits.
     from jaxgrasp.grasp.gpd_images import hand_images
 
-    for chunk in (1, 2, None):
-        chunked = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk)
+    # On one thread or several (the chunks' calls side by side, a CPU's default).
+    for chunk, workers in ((1, 1), (1, 3), (2, 2), (None, None)):
+        chunked = hand_images(pts, nrm, mask, sh, sh_mask, *hands, chunk=chunk, workers=workers)
         np.testing.assert_array_equal(np.asarray(chunked), batch)
     # A whole chunk in one vmap, as accelerators run it (scorers.GPD_IMAGE_BATCH), in the
     # per-pixel order they use: the same bits.
@@ -329,3 +332,36 @@ def test_weight_loading_errors(tmp_path, monkeypatch, blank_model):
     (tmp_path / "lenet_15ch.npz").write_bytes(b"\x00" * 10)
     with pytest.raises(InputError, match="not a readable npz"):
         load_gpd_conv_weights(gpd_model, tmp_path)
+
+
+def test_run_calls_keeps_order_and_raises():
+    """Calls on several threads run side by side and come back in their order, the same as
+    one after the other, and a call's error reaches the caller."""
+    import threading
+
+    from jaxgrasp.grasp.gpd_images import MAX_CHUNK_WORKERS, chunk_workers, run_calls
+
+    def call(i):
+        return jnp.arange(4) * i
+
+    calls = [lambda i=i: call(i) for i in range(6)]
+    serial = [np.asarray(x) for x in run_calls(calls, 1)]
+    for workers in (2, 3, 10):
+        out = run_calls(calls, workers)
+        assert len(out) == 6
+        for a, b in zip(out, serial, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), b)
+    # Two calls that each wait for the other finish only if they run side by side.
+    meet = threading.Barrier(2, timeout=60)
+    both = run_calls([lambda: (meet.wait(), call(1))[1], lambda: (meet.wait(), call(2))[1]], 2)
+    np.testing.assert_array_equal(np.asarray(both[1]), serial[2])
+
+    def bad():
+        raise ValueError("chunk failed")
+
+    with pytest.raises(ValueError, match="chunk failed"):
+        run_calls([calls[0], bad, calls[1]], 2)
+    assert chunk_workers(3, jnp.zeros(2)) == 3 and chunk_workers(0, jnp.zeros(2)) == 1
+    if hasattr(os, "sched_getaffinity"):  # a CPU array: one thread per usable core
+        cores = len(os.sched_getaffinity(0))
+        assert chunk_workers(None, jnp.zeros(2)) == min(cores, MAX_CHUNK_WORKERS)

@@ -30,18 +30,21 @@ def _pixel_index(u, inside, axes, size: int, real):
     return jnp.where(inside, flat, size * size)
 
 def _segments(flat, num_pixels: int):
-    """Stable order of points by pixel, each pixel's first position in it, and its count.
+    """Stable order of points by pixel, each pixel's first position in it, its count, and
+    the pixel of every position in that order (num_pixels for the cropped points, last).
 
     One sort of the unique int32 keys pixel * n + index (cheaper than a stable argsort).
     """
     n = flat.shape[0]
     counts = jnp.zeros((num_pixels + 1,), jnp.int32).at[flat].add(1)[:num_pixels]
     if (num_pixels + 1) * n < 2**31:
-        order = jnp.sort(flat * n + jnp.arange(n, dtype=jnp.int32)) % n
+        keys = jnp.sort(flat * n + jnp.arange(n, dtype=jnp.int32))
+        order, pixel = keys % n, keys // n
     else:
         order = jnp.argsort(flat, stable=True)
+        pixel = flat[order]
     starts = jnp.cumsum(counts) - counts
-    return order, starts, counts
+    return order, starts, counts, pixel
 
 def _projected(u, inside, size: int, real):
     """Depth (3, P) and flat pixel index (3, P) of the points in the 3 projections."""
@@ -50,7 +53,7 @@ def _projected(u, inside, size: int, real):
     return dep, flat
 
 def pixel_streams(u, inside, size: int, real):
-    """Depth (3, P) and pixel segments (order, starts, counts) of the 3 projections."""
+    """Depth (3, P) and pixel segments (order, starts, counts, pixel) of the 3 projections."""
     dep, flat = _projected(u, inside, size, real)
     # One 1-D sort per projection: XLA:CPU sorts a batch of rows several times slower.
     segs = [_segments(f, size * size) for f in flat]
@@ -73,11 +76,11 @@ def _per_pixel_scan(step, vals, seg, init):
     """Apply `step(state, value, k)` to every pixel's k-th value, k = 0, 1, ...; exact GPD order.
 
     vals (3, n, ...) are per-point values already in each projection's pixel order, seg =
-    (order, starts, counts) of `_segments` stacked over the 3 projections, init the per-pixel
-    state (3, NPIX, ...). One loop step updates all pixels of all projections at once; the
+    (order, starts, counts, pixel) of `_segments` stacked over the 3 projections, init the
+    per-pixel state (3, NPIX, ...). One loop step updates all pixels of all projections at once; the
     loop runs as many steps as the fullest pixel has points.
     """
-    _, starts, counts = seg
+    starts, counts = seg[1], seg[2]
     take = jax.vmap(lambda v, i: v[i])
 
     def body(carry):
@@ -110,7 +113,7 @@ def _cascade_scan(step, vals, seg, init):
     points, so the loop's work falls from (pixels x steps of the fullest pixel) to about
     n per stage.
     """
-    _, starts, counts = seg
+    starts, counts = seg[1], seg[2]
     n, npix = vals.shape[1], counts.shape[1]
     take = jax.vmap(lambda v, i: v[i])
     put = jax.vmap(lambda o, i, x: o.at[i].set(x, mode="drop"))
@@ -157,19 +160,18 @@ def _segment_scan(step, vals, seg, init):
 
     Point j of a projection continues its pixel's state (its rank k = j - the pixel's start)
     or, at a pixel's first point, starts from `init`; each pixel's final state is the one
-    after its last point. The same steps in the same order as `_per_pixel_scan`, so the
-    same bits, but the work is one step per point instead of one per pixel and per point of
-    the fullest pixel: the faster order on a CPU.
+    after its last point, scattered to the pixel. The same steps in the same order as
+    `_per_pixel_scan`, so the same bits, but the work is one step per point instead of one
+    per pixel and per point of the fullest pixel: the faster order on a CPU. (On a 2-core
+    CPU, 256 baseball hands' point channels took 0.084 s so, 0.099 s gathering each pixel's
+    last state and 0.116 s finding each position's pixel by a binary search: same bits.)
     """
-    _, starts, counts = seg
+    starts, counts = seg[1], seg[2]
     n = vals.shape[1]
     npix = counts.shape[1]
-    # pixel of every sorted position: the pixel whose [start, start + count) holds it
-    ends = starts + counts
-    pos = jnp.arange(n, dtype=jnp.int32)
-    pix = jax.vmap(lambda e: jnp.searchsorted(e, pos, side="right"))(ends)  # (3, n)
+    pix = seg[3]  # the pixel of every sorted position, npix past the last
     pix_c = jnp.minimum(pix, npix - 1)
-    rank = pos[None] - jnp.take_along_axis(starts, pix_c, axis=1)
+    rank = jnp.arange(n, dtype=jnp.int32)[None] - jnp.take_along_axis(starts, pix_c, axis=1)
     zero = jnp.zeros_like(init[:, 0])
 
     def body(state, x):
@@ -180,10 +182,10 @@ def _segment_scan(step, vals, seg, init):
 
     _, out = jax.lax.scan(body, zero, (jnp.moveaxis(vals, 1, 0), rank.T))
     out = jnp.moveaxis(out, 0, 1)  # (3, n, ...)
-    last = jnp.clip(ends - 1, 0, n - 1)
-    final = jax.vmap(lambda o, i: o[i])(out, last)
-    hit = (counts > 0).reshape(counts.shape + (1,) * (final.ndim - 2))
-    return jnp.where(hit, final, init)
+    # each pixel's last position writes its state there; the other positions are dropped
+    last = (rank + 1 == jnp.take_along_axis(counts, pix_c, axis=1)) & (pix < npix)
+    dest = jnp.where(last, pix, npix)
+    return jax.vmap(lambda o, d, v: o.at[d].set(v, mode="drop"))(init, dest, out)
 
 def _scan(order: str):
     """The per-pixel evaluation of `order` (see ORDERS; the same bits whichever)."""
