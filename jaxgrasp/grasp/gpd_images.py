@@ -326,12 +326,11 @@ def run_calls(calls, workers: int) -> list:
 
 
 def by_volume_chunks(fn, counts: np.ndarray, hands, chunk: int, limit: int, step: int = 64,
-                     minimum: int = 256, workers: int | None = 1) -> Array:
-    """fn(hands_of_chunk, size) over the chunks of `volume_chunks` (on `workers` threads, see
-    `run_calls`; None: `chunk_workers`' default), the outputs back in the hands' order."""
+                     minimum: int = 256) -> Array:
+    """fn(hands_of_chunk, size) over the chunks of `volume_chunks`, one after the other, the
+    outputs back in the hands' order (one half of `hand_images`, for timing it alone)."""
     plan, back = volume_chunks(counts, chunk, limit, step, minimum)
-    calls = [partial(fn, tuple(h[sel] for h in hands), size) for sel, size in plan]
-    return jnp.concatenate(run_calls(calls, chunk_workers(workers, hands[0])))[back]
+    return jnp.concatenate([fn(tuple(h[sel] for h in hands), size) for sel, size in plan])[back]
 
 def hand_images(points, normals, mask, shadow, shadow_mask, rots, samples, bottoms, centers,
                 geom: ImageGeometry = DEFAULT_GEOMETRY, batch_size: int | None = 32,

@@ -21,14 +21,6 @@ NUM_PROJECTIONS = 3
 # Unit-coordinate axes (rows, cols, depth) of each projection, GPD's row swaps (0,2) then (1,2).
 PROJECTIONS = ((0, 1, 2), (2, 1, 0), (2, 0, 1))
 
-def _pixel_index(u, inside, axes, size: int, real):
-    """Flat pixel (row * size + col) of each point for one projection; size**2 when cropped."""
-    cell = jnp.asarray(1.0, real) / size
-    a = jnp.minimum(jnp.floor(u[:, axes[0]] / cell), size - 1).astype(jnp.int32)
-    b = jnp.minimum(jnp.floor(u[:, axes[1]] / cell), size - 1).astype(jnp.int32)
-    flat = (size - 1 - a) * size + b
-    return jnp.where(inside, flat, size * size)
-
 def _segments(flat, num_pixels: int):
     """Stable order of points by pixel, each pixel's first position in it, its count, and
     the pixel of every position in that order (num_pixels for the cropped points, last).
@@ -47,9 +39,18 @@ def _segments(flat, num_pixels: int):
     return order, starts, counts, pixel
 
 def _projected(u, inside, size: int, real):
-    """Depth (3, P) and flat pixel index (3, P) of the points in the 3 projections."""
-    flat = jnp.stack([_pixel_index(u, inside, ax, size, real) for ax in PROJECTIONS])
-    dep = jnp.stack([u[:, ax[2]] for ax in PROJECTIONS])
+    """Depth (3, P) and flat pixel index (3, P) of the points (unit coordinates (P, 3)) in
+    the 3 projections."""
+    return _projected_rows((u[:, 0], u[:, 1], u[:, 2]), inside, size, real)
+
+def _projected_rows(u, inside, size: int, real):
+    """`_projected` of unit coordinates given as rows (u0, u1, u2): each axis' cell once,
+    the flat pixel (row * size + col) per projection, size**2 where cropped."""
+    cell = jnp.asarray(1.0, real) / size
+    cells = [jnp.minimum(jnp.floor(ui / cell), size - 1).astype(jnp.int32) for ui in u]
+    flat = jnp.stack([jnp.where(inside, (size - 1 - cells[rows]) * size + cells[cols], size * size)
+                      for rows, cols, _ in PROJECTIONS])  # fmt: skip
+    dep = jnp.stack([u[d] for _, _, d in PROJECTIONS])
     return dep, flat
 
 def pixel_streams(u, inside, size: int, real):
@@ -249,14 +250,10 @@ def shadow_means(u, inside, size: int, real, shadow_mean: str, order: str):
 def shadow_sums_rows(u, inside, size: int, real):
     """`shadow_means`' "sum" mean of unit coordinates given as rows (u0, u1, u2)."""
     npix = size * size
-    cell = jnp.asarray(1.0, real) / size
-    cells = [jnp.minimum(jnp.floor(ui / cell), size - 1).astype(jnp.int32) for ui in u]
+    dep, flat = _projected_rows(u, inside, size, real)
     # One flat index over the 3 projections (each with its cropped slot npix), scalar adds.
-    idx = jnp.concatenate([
-        jnp.where(inside, (size - 1 - cells[rows]) * size + cells[cols], npix) + k * (npix + 1)
-        for k, (rows, cols, _) in enumerate(PROJECTIONS)])  # fmt: skip
-    fixed = jnp.concatenate([jnp.round(jnp.clip(u[dep], 0, 1) * (2**_FIXED_BITS))
-                             for _, _, dep in PROJECTIONS]).astype(jnp.int32)  # fmt: skip
+    idx = (flat + jnp.arange(NUM_PROJECTIONS, dtype=jnp.int32)[:, None] * (npix + 1)).ravel()
+    fixed = jnp.round(jnp.clip(dep, 0, 1) * (2**_FIXED_BITS)).astype(jnp.int32).ravel()
     bins = jnp.zeros((NUM_PROJECTIONS * (npix + 1),), jnp.int32)
 
     def scatter(v):
